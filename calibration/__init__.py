@@ -1,0 +1,1 @@
+"""Board detection, calibration, collinear rectification, calibration files, rectify stage."""

@@ -1,0 +1,1 @@
+"""Device drivers, the simulated rig, the Multiview type, ring buffer and recorder/reader."""

@@ -1,0 +1,1 @@
+"""Network, warping, losses, trainer, metrics, SGBM baseline and Rerun streaming."""
