@@ -1,0 +1,28 @@
+# The built-in simulated rig: three ideal cameras 4 cm apart, procedural scenes with exact
+# ground truth. `rigd finetune --live` and `rigd capture` use this when no --rig is given.
+kind: sim
+name: sim-triplet
+sim:
+  views: [left, center, right]
+  baseline_m: 0.04
+  focal_px: 560.0
+  fps: 10.0
+  output: ideal      # ideal = already rectified; raw = per-camera intrinsics, distortion, pose error
+  seed: 0
+rectify:
+  width: 640
+  height: 480
+buffer_capacity: 64
+finetune:
+  preset: small
+  crop: [256, 512]
+  batch: 2
+  lr: 1.0e-4
+  loss_mode: full
+  loss_weights: {photo: 1.0, unc: 0.01, mutual: 0.03, smooth: 0.03}
+  checkpoint_dir: checkpoints
+  checkpoint_every: 50
+  torch_threads: 1
+rerun:
+  sink: save
+  path: rigd.rrd
