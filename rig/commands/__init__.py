@@ -1,0 +1,1 @@
+"""`rigd` subcommands of the rig package (capture, finetune)."""

@@ -1,0 +1,102 @@
+"""Rig files: the shipped examples load; every kind of bad input is refused on one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from rig.config import RigConfig, load_rig, parse_rig
+from rig.errors import ConfigError
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "rig" / "examples"
+
+
+@pytest.mark.parametrize("kind", ["sim", "multi-eye", "moving-eye"])
+def test_examples_load(kind):
+    cfg = load_rig(EXAMPLES / f"{kind}.yaml")
+    assert cfg.kind == kind
+    if kind == "multi-eye":
+        assert list(cfg.cameras) == ["left", "center", "right"]
+        assert all(c.fourcc == "MJPG" and c.exposure == 156 for c in cfg.cameras.values())
+    if kind == "moving-eye":
+        assert cfg.rail.backend == "grbl" and cfg.rail.stops_mm == [0.0, 40.0, 80.0]
+
+
+def test_no_file_is_the_sim_rig():
+    cfg = load_rig(None)
+    assert isinstance(cfg, RigConfig) and cfg.kind == "sim"
+
+
+def _err(data) -> str:
+    with pytest.raises(ConfigError) as e:
+        parse_rig(data)
+    msg = str(e.value)
+    assert "\n" not in msg
+    return msg
+
+
+def test_wrong_type_names_key_path():
+    msg = _err({"kind": "sim", "cameras": {"center": {"fps": "thirty"}}})
+    assert msg == "cameras.center.fps: expected a positive number, got 'thirty'"
+
+
+def test_out_of_range():
+    assert _err({"cameras": {"center": {"fps": 0}}}).startswith("cameras.center.fps: expected a positive number")
+    assert "rectify.crop_margin" in _err({"rectify": {"crop_margin": 0.7}})
+    assert "cameras.left.buffer_size" in _err({"cameras": {"left": {"buffer_size": 50}}})
+
+
+def test_unknown_key_did_you_mean():
+    assert _err({"kidn": "sim"}) == "kidn: unknown key (did you mean 'kind'?)"
+    assert "rail.stops_mn: unknown key (did you mean 'stops_mm'?)" == _err(
+        {"rail": {"stops_mn": [0, 1]}}
+    )
+    assert "did you mean 'multi-eye'" in _err({"kind": "multieye"})
+
+
+def test_bool_is_not_a_number_and_vice_versa():
+    assert "rail.home_on_start: expected true or false" in _err({"rail": {"home_on_start": 1}})
+    assert "rectify.width" in _err({"rectify": {"width": True}})
+
+
+def test_kind_needs():
+    assert "multi-eye rig needs a center camera" in _err({"kind": "multi-eye", "cameras": {"left": {"source": "x"}}})
+    assert "cameras.right.source" in _err(
+        {"kind": "multi-eye", "cameras": {"center": {"source": "/dev/video0"}, "right": {}}}
+    )
+    assert "rail:" in _err({"kind": "moving-eye", "cameras": {"center": {"source": "/dev/video0"}}})
+    msg = _err(
+        {
+            "kind": "moving-eye",
+            "cameras": {"center": {"source": "/dev/video0"}},
+            "rail": {"port": "loop://", "stops_mm": [0, 400], "soft_limits_mm": [0, 300]},
+        }
+    )
+    assert msg.startswith("rail.stops_mm[1]: expected a position within rail.soft_limits_mm")
+    assert "cameras.middle: unknown view name" in _err({"cameras": {"middle": {}}})
+
+
+def test_missing_calibration_file(tmp_path):
+    f = tmp_path / "rig.yaml"
+    f.write_text("kind: sim\ncalibration: nope.yaml\n")
+    with pytest.raises(ConfigError, match=r"calibration: file .*nope.yaml' not found; run `rigd calibrate`"):
+        load_rig(f)
+    (tmp_path / "nope.yaml").write_text("x: 1\n")
+    assert load_rig(f).calibration == str(tmp_path / "nope.yaml")  # relative to the rig file
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_rig(tmp_path / "absent.yaml")
+    with pytest.raises(ConfigError, match="is not a file"):
+        load_rig(tmp_path)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("kind: sim\ncameras: [unclosed\n")
+    with pytest.raises(ConfigError, match=r"malformed YAML") as e:
+        load_rig(bad)
+    assert "line" in str(e.value) and "\n" not in str(e.value)
+    top = tmp_path / "list.yaml"
+    top.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="rig file: expected a mapping"):
+        load_rig(top)
