@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from capture import recorder
-from capture.recorder import SceneWriter, decode_disparity, encode_disparity, find_scenes, read_scene
+from capture.recorder import (
+    SceneWriter,
+    decode_disparity,
+    encode_disparity,
+    find_scenes,
+    read_scene,
+)
 from rig.errors import DataError
 from tests.conftest import make_multiview
 
