@@ -96,6 +96,17 @@ def scene_meta(mv: Multiview) -> dict:
     }
 
 
+def encode_scene(mv: Multiview) -> list[tuple[str, bytes]]:
+    """The files of a scene folder as (name, bytes), meta.json last."""
+    files = [(f"{v}.png", _png(cv2.cvtColor(mv.images[v], cv2.COLOR_RGB2BGR))) for v in mv.views]
+    if mv.gt_disparity is not None:
+        files.append((GT_NAME, _png(encode_disparity(mv.gt_disparity))))
+    for v, mask in sorted(mv.occlusion.items()):
+        files.append((f"occlusion_{v}.png", _png(np.where(mask, 255, 0).astype(np.uint8))))
+    files.append((META, json.dumps(scene_meta(mv), indent=1, default=_json_default).encode()))
+    return files
+
+
 class SceneWriter:
     """Writes Multiviews as scene folders under ``out_dir``, atomically.
 
@@ -138,14 +149,7 @@ class SceneWriter:
             final = self.out_dir / f"{sid}-{n}"
             n += 1
         tmp = self.out_dir / (TMP_PREFIX + final.name)
-        files: list[tuple[str, bytes]] = [
-            (f"{v}.png", _png(cv2.cvtColor(mv.images[v], cv2.COLOR_RGB2BGR))) for v in mv.views
-        ]
-        if mv.gt_disparity is not None:
-            files.append((GT_NAME, _png(encode_disparity(mv.gt_disparity))))
-        for v, mask in sorted(mv.occlusion.items()):
-            files.append((f"occlusion_{v}.png", _png(np.where(mask, 255, 0).astype(np.uint8))))
-        files.append((META, json.dumps(scene_meta(mv), indent=1, default=_json_default).encode()))
+        files = encode_scene(mv)
         try:
             tmp.mkdir()
             for name, data in files:

@@ -1,0 +1,1 @@
+"""Speed benchmarks (not tests): each prints a table and writes JSON to benchmarks/results/."""

@@ -1,0 +1,79 @@
+"""Shared benchmark plumbing: timing, a printed table, a JSON file with the machine named."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def time_it(fn: Callable[[], object], repeat: int, warmup: int = 1) -> dict[str, float]:
+    """Median / min / mean seconds of ``repeat`` calls after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    ts.sort()
+    return {"median_s": ts[len(ts) // 2], "min_s": ts[0], "mean_s": sum(ts) / len(ts), "n": repeat}
+
+
+def machine() -> dict[str, object]:
+    info: dict[str, object] = {
+        "python": platform.python_version(),
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+    }
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+        info["torch_threads"] = torch.get_num_threads()
+        if torch.cuda.is_available():
+            info["gpu"] = torch.cuda.get_device_name(0)
+    except ImportError:
+        pass
+    try:
+        import cv2
+
+        info["opencv"] = cv2.__version__
+        info["opencv_threads"] = cv2.getNumThreads()
+    except ImportError:
+        pass
+    return info
+
+
+def report(name: str, columns: list[str], rows: list[list[object]], extra: dict | None = None) -> Path:
+    """Print ``rows`` as a table and write them (with the machine) to results/<name>.json."""
+    cells = [[_fmt(c) for c in row] for row in rows]
+    widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(columns)]
+    print("  ".join(h.ljust(w) for h, w in zip(columns, widths, strict=True)))
+    print("  ".join("-" * w for w in widths))
+    for r in cells:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    out = RESULTS / f"{name}.json"
+    doc = {
+        "benchmark": name,
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "machine": machine(),
+        "columns": columns,
+        "rows": [dict(zip(columns, r, strict=True)) for r in rows],
+        **(extra or {}),
+    }
+    out.write_text(json.dumps(doc, indent=1))
+    print(f"wrote {out}")
+    return out
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
