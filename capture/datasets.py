@@ -1,0 +1,125 @@
+"""Real multi-view benchmark sets (Middlebury 2001/2003, KITTI 2015) as Multiviews.
+
+The Middlebury multi-view sets are rectified, collinear and equally spaced, numbered left to
+right: a pixel at x in a reference view appears at x − d·k in the view k steps to its right.
+:func:`load_middlebury` picks three views ``step`` apart around a view with ground truth, so the
+triplet is exactly the multiscopic geometry rigd assumes. Ground truth is converted to pixels for
+that spacing; unknown pixels are 0. Occlusion masks are derived from the center ground truth by a
+z-buffered forward warp (:func:`occlusion_from_disparity`), since the sets ship none (teddy's
+``nonocc.png`` excepted, which covers one side only).
+
+Positions are in units of the adjacent-view spacing (the metric baseline is not given), so only
+the ratios between views matter — which is all that training and evaluation use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from capture.multiview import Multiview
+from rig.errors import DataError
+
+
+@dataclass(frozen=True)
+class MiddleburySet:
+    """How one folder layout names its views and scales its ground truth."""
+
+    view_name: str  # format string over the view index
+    gt_name: str  # format string over the reference view index
+    gt_views: tuple[int, ...]  # views that have ground truth
+    n_views: int
+    per_step_divisor: float  # stored value / this = disparity per adjacent step (px)
+
+
+SETS = {
+    "middlebury2001": MiddleburySet("im{}.ppm", "disp{}.pgm", (2, 6), 9, 32.0),
+    "middlebury2003": MiddleburySet("im{}.ppm", "disp{}.pgm", (2, 6), 9, 16.0),
+    "tsukuba": MiddleburySet("scene1.row3.col{}.ppm", "truedisp.row3.col{}.pgm", (3,), 5, 16.0),
+}
+
+
+def _imread_rgb(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataError(f"image {str(path)!r} is missing or unreadable")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def occlusion_from_disparity(disp: np.ndarray, scale: float, tol: float = 0.5) -> np.ndarray:
+    """Center pixels hidden in a side view, from the center view's disparity alone.
+
+    disp: (H, W) px for the reference baseline, 0 = unknown. scale: signed s_k·direction, i.e.
+    the side view sees center pixel u at ``u − scale·disp`` (scale > 0 for a view to the right,
+    < 0 for one to the left). A center pixel is occluded when another center pixel with a larger
+    disparity lands on the same side-view pixel (it is in front), or it falls outside the frame.
+    Returns (H, W) bool, True = occluded (never where the disparity is unknown).
+    """
+    h, w = disp.shape
+    x = np.arange(w, dtype=np.float64)[None, :] - scale * disp
+    col = np.round(x).astype(np.int64)
+    inside = (col >= 0) & (col < w) & (disp > 0)
+    # z-buffer: the largest disparity that lands on each side-view pixel, row by row.
+    front = np.full((h, w), -np.inf)
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    np.maximum.at(front, (rows[inside], col[inside]), disp[inside])
+    seen = np.zeros((h, w), bool)
+    seen[inside] = disp[inside] >= front[rows[inside], col[inside]] - tol
+    return ~seen & (disp > 0)  # unknown pixels are not claimed occluded
+
+
+def load_middlebury(scene_dir: str | Path, step: int = 1, set_name: str | None = None) -> Multiview:
+    """Three views ``step`` apart around the first ground-truth view that allows it.
+
+    Returns a rectified Multiview (left, center, right) whose ``gt_disparity`` is in px for the
+    ``step``-view spacing and whose positions are ±step (units of the adjacent spacing).
+    """
+    scene_dir = Path(scene_dir)
+    if set_name is None:
+        set_name = "tsukuba" if scene_dir.name == "tsukuba" else scene_dir.parent.name
+    if set_name not in SETS:
+        raise DataError(f"{str(scene_dir)!r}: unknown data set {set_name!r}, expected one of {sorted(SETS)}")
+    spec = SETS[set_name]
+    first = 1 if set_name == "tsukuba" else 0
+    last = first + spec.n_views - 1
+    for ref in spec.gt_views:
+        if ref - step >= first and ref + step <= last and (scene_dir / spec.view_name.format(ref + step)).exists():
+            break
+    else:
+        raise DataError(f"{str(scene_dir)!r}: no ground-truth view has views {step} steps to both sides")
+    raw = cv2.imread(str(scene_dir / spec.gt_name.format(ref)), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise DataError(f"ground truth {str(scene_dir / spec.gt_name.format(ref))!r} is missing or unreadable")
+    gt = raw.astype(np.float32) / spec.per_step_divisor * step
+    images = {
+        "left": _imread_rgb(scene_dir / spec.view_name.format(ref - step)),
+        "center": _imread_rgb(scene_dir / spec.view_name.format(ref)),
+        "right": _imread_rgb(scene_dir / spec.view_name.format(ref + step)),
+    }
+    return Multiview(
+        images=images,
+        timestamps_ns=dict.fromkeys(images, 0),
+        positions_m={"left": -float(step), "center": 0.0, "right": float(step)},
+        rig_kind="dataset",
+        rectified=True,
+        gt_disparity=gt,
+        occlusion={
+            "left": occlusion_from_disparity(gt, -1.0),
+            "right": occlusion_from_disparity(gt, 1.0),
+        },
+        extra={"dataset": set_name, "scene": scene_dir.name, "reference_view": ref, "step": step},
+    )
+
+
+def middlebury_scenes(data_root: str | Path) -> list[Path]:
+    """Every Middlebury multi-view scene folder under the shared data root (map has 2 views: left out)."""
+    root = Path(data_root)
+    out = []
+    for set_name in ("middlebury2001", "middlebury2003"):
+        d = root / set_name
+        if d.is_dir():
+            out += sorted(p for p in d.iterdir() if p.is_dir() and p.name != "map")
+    return out

@@ -1,0 +1,62 @@
+"""Real Middlebury triplets: the loader's ground truth really maps center pixels into both side
+views (checked by warping), and the derived occlusion masks are where pixels really vanish."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from capture.datasets import load_middlebury, middlebury_scenes, occlusion_from_disparity
+from rig.errors import DataError
+
+
+def warp_error(mv, view: str, offset: float = 0.0) -> float:
+    h, w = mv.size
+    d = mv.gt_disparity + offset
+    sign = -1.0 if view == "right" else 1.0
+    xs = (np.arange(w, dtype=np.float32)[None, :] + sign * d * mv.scale(view)).astype(np.float32)
+    ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).astype(np.float32)
+    warped = cv2.remap(mv.images[view].astype(np.float32), xs, ys, cv2.INTER_LINEAR)
+    ok = ~mv.occlusion[view] & (mv.gt_disparity > 0) & (xs >= 0) & (xs <= w - 1)
+    return float(np.abs(warped - mv.images["center"].astype(np.float32))[ok].mean())
+
+
+def occ_unknown(d, occ) -> bool:
+    return bool(occ[d <= 0].any())
+
+
+def test_occlusion_from_disparity_known_case():
+    # A near strip (disparity 4) in front of a far plane (disparity 1), view to the right:
+    # the far pixels just left of the strip are covered by it in the right view.
+    d = np.ones((1, 20), np.float32)
+    d[0, 19] = 0.0  # unknown: never claimed occluded
+    d[0, 10:14] = 4.0
+    occ = occlusion_from_disparity(d, 1.0)
+    assert occ[0, 0]  # u − 1 < 0: outside the frame
+    assert occ[0, 7:10].all() and not occ[0, 10:14].any()  # far pixels 7..9 hidden behind 6..9
+    assert not occ[0, 14:].any() and not occ_unknown(d, occ)
+    occ_left = occlusion_from_disparity(d, -1.0)  # left view: hidden on the strip's right side
+    assert occ_left[0, 14:17].all() and not occ_left[0, 7:10].any()
+
+
+@pytest.mark.parametrize("step", [1, 2])
+def test_middlebury_ground_truth_warps(data_dir, step):
+    scenes = middlebury_scenes(data_dir)
+    assert len(scenes) >= 6
+    for scene in scenes:
+        mv = load_middlebury(scene, step=step)
+        assert mv.views == ["left", "center", "right"] and mv.scale("left") == 1.0
+        for view in ("left", "right"):
+            exact, off = warp_error(mv, view), warp_error(mv, view, 1.0)
+            assert exact < 14.0, (scene.name, view, exact)
+            assert off > 1.15 * exact, (scene.name, view, exact, off)
+        occ = mv.occlusion["right"]
+        assert 0.001 < occ.mean() < 0.3, (scene.name, occ.mean())
+
+
+def test_middlebury_bad_input(tmp_path, data_dir):
+    with pytest.raises(DataError, match="no ground-truth view has views 5 steps"):
+        load_middlebury(data_dir / "middlebury2003" / "teddy", step=5)
+    with pytest.raises(DataError, match="unknown data set"):
+        load_middlebury(tmp_path)
