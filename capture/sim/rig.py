@@ -1,0 +1,118 @@
+"""The simulated multiscopic rig: a live, drifting procedural scene seen by ideal or raw cameras.
+
+Live behaviour of ``capture()``: it renders the scene at the current scene time, then advances the
+time by ``1/fps``; surfaces drift (bounded oscillation, see scene.py). Every
+``cfg.relayout_every`` captures (0 = never) it first draws a fresh layout (``new_scene()``) and
+restarts the scene time at 0, so a long live run sees many scenes, not one.
+
+Determinism: raw camera errors come from ``SeedSequence([seed, 1])`` and the k-th layout from
+``SeedSequence([seed, 2, k])``; nothing depends on wall-clock time except the timestamps.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from capture.multiview import Multiview
+from capture.sim.cameras import SimCamera, make_ideal_cameras, make_raw_cameras
+from capture.sim.config import OUTPUTS, VIEW_OFFSETS, SimConfig
+from capture.sim.render import render_plane_texture, render_view
+from capture.sim.scene import SceneLayout, random_layout
+from capture.sim.truth import center_depth, disparity_from_invdepth, occlusion_mask
+from rig.errors import ConfigError
+
+
+class SimRig:
+    """Simulated rig (see module docstring).
+
+    ideal_cameras: view → SimCamera, shared K, R = I, centres (±b, 0, 0) / (0, ±b, 0), no
+        distortion. raw_cameras: view → the TRUE raw SimCamera (own K, distortion, pose error).
+    """
+
+    def __init__(self, cfg: SimConfig | None = None):
+        self.cfg = cfg if cfg is not None else SimConfig()
+        self.ideal_cameras: dict[str, SimCamera] = make_ideal_cameras(self.cfg)
+        raw_rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 1]))
+        self.raw_cameras: dict[str, SimCamera] = make_raw_cameras(self.cfg, raw_rng)
+        self.scene_index = -1
+        self.scene_time_s = 0.0
+        self.captures = 0
+        self.layout: SceneLayout
+        self.new_scene()
+
+    # -- scene control -------------------------------------------------------------------------
+
+    def new_scene(self) -> None:
+        """Draw the next random layout (deterministic from seed and a counter); time → 0."""
+        self.scene_index += 1
+        rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 2, self.scene_index]))
+        self.layout = random_layout(self.cfg, rng)
+        self.scene_time_s = 0.0
+
+    def capture(self) -> Multiview:
+        """Next live scene in ``cfg.output`` form; advances time by 1/fps (see module doc)."""
+        every = self.cfg.relayout_every
+        if every and self.captures and self.captures % every == 0:
+            self.new_scene()
+        mv = self.render()
+        mv.seq = self.captures
+        self.captures += 1
+        self.scene_time_s += 1.0 / self.cfg.fps
+        return mv
+
+    # -- rendering -----------------------------------------------------------------------------
+
+    def render(self, t: float | None = None, output: str | None = None) -> Multiview:
+        """The current layout at scene time ``t`` (default: now), without advancing time.
+
+        output: "ideal" (rectified, with gt_disparity and occlusion) or "raw"; default cfg.output.
+        """
+        t = self.scene_time_s if t is None else float(t)
+        output = self.cfg.output if output is None else output
+        if output not in OUTPUTS:
+            raise ConfigError(f"sim render output: expected one of {list(OUTPUTS)}, got {output!r}")
+        planes = self.layout.planes_at(t)
+        cams = self.ideal_cameras if output == "ideal" else self.raw_cameras
+        ss = self.cfg.supersample
+        images = {v: render_view(cam, planes, ss, backdrop=True) for v, cam in cams.items()}
+        stamp = time.monotonic_ns()
+        b = self.cfg.baseline_m
+        positions = {}
+        for v in self.cfg.views:
+            ox, oy = VIEW_OFFSETS[v]
+            positions[v] = float((ox + oy) * b)
+        extra = {"scene_time_s": t, "seed": self.cfg.seed, "scene_index": self.scene_index}
+        mv_kwargs = dict(
+            images=images,
+            timestamps_ns={v: stamp for v in images},
+            positions_m=positions,
+            rig_kind="sim",
+            camera_ids={v: f"sim-{v}" for v in images},
+            extra=extra,
+        )
+        if output == "raw":
+            extra["raw"] = True
+            return Multiview(rectified=False, focal_px=None, **mv_kwargs)
+        center = self.ideal_cameras["center"]
+        invd, ids = center_depth(center, planes)
+        occlusion = {
+            v: occlusion_mask(center, cam, planes, invd, ids)
+            for v, cam in self.ideal_cameras.items() if v != "center"
+        }
+        extra["raw"] = False
+        return Multiview(
+            rectified=True, focal_px=self.cfg.focal_px,
+            gt_disparity=disparity_from_invdepth(invd, self.cfg.focal_px, b),
+            occlusion=occlusion, **mv_kwargs,
+        )
+
+    def render_plane_texture(self, camera: SimCamera, texture: np.ndarray, rvec, tvec, size_m,
+                             background: np.ndarray | tuple | None = None) -> np.ndarray:
+        """Render one textured rectangle (pose: plane frame → world) through ``camera``.
+
+        See capture.sim.render.render_plane_texture; uses this rig's supersampling.
+        """
+        return render_plane_texture(camera, texture, rvec, tvec, size_m, background,
+                                    self.cfg.supersample)

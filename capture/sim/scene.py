@@ -1,0 +1,158 @@
+"""Random scene layouts: textured planar surfaces that drift over time, in front of a background.
+
+A layout is drawn from a seeded generator: ``n_surfaces`` rectangles, some fronto-parallel and
+some slanted (yaw up to ±50°, pitch up to ±25°), at depths drawn uniformly in *disparity* (so near
+surfaces, i.e. large disparities, are as common as far ones), many placed next to an earlier one
+so that they partly overlap and occlude each other; plus a large, nearly fronto-parallel
+background plane near ``max_depth_m`` that fills every camera's view.
+
+Motion: each surface oscillates along its own direction, ``c(t) = c0 + A·sin(2πt/T + φ)``, with
+peak speed ``drift_m_per_s``; the motion is bounded, so a layout can run live for ever without
+surfaces leaving the depth range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from capture.sim.config import SimConfig
+from capture.sim.render import TexturedPlane
+from capture.sim.textures import natural_texture
+
+MAX_TEXTURE_SIDE = 1400
+
+
+@dataclass
+class Surface:
+    """A textured rectangle with its motion. Lengths in m, angles in rad, time in s.
+
+    R: (3, 3) plane → world rotation (columns: texture x, texture y, normal).
+    centre: (3,) world position of the rectangle centre at t = 0 (mean of the oscillation).
+    amplitude: (3,) oscillation amplitude vector (m); period_s, phase: of the oscillation.
+    """
+
+    texture: np.ndarray
+    R: np.ndarray
+    centre: np.ndarray
+    size_m: tuple[float, float]
+    amplitude: np.ndarray
+    period_s: float = 10.0
+    phase: float = 0.0
+
+    def plane_at(self, t: float) -> TexturedPlane:
+        c = self.centre + self.amplitude * np.sin(2.0 * np.pi * t / self.period_s + self.phase)
+        w, h = self.size_m
+        origin = c - 0.5 * w * self.R[:, 0] - 0.5 * h * self.R[:, 1]
+        return TexturedPlane(self.texture, self.R, origin, self.size_m)
+
+    def corners0(self) -> np.ndarray:
+        """(4, 3) world corners at the oscillation centre."""
+        return self.plane_at_offset(np.zeros(3)).corners()
+
+    def plane_at_offset(self, offset: np.ndarray) -> TexturedPlane:
+        w, h = self.size_m
+        origin = self.centre + offset - 0.5 * w * self.R[:, 0] - 0.5 * h * self.R[:, 1]
+        return TexturedPlane(self.texture, self.R, origin, self.size_m)
+
+
+@dataclass
+class SceneLayout:
+    """surfaces[0] is the background; ``planes_at(t)`` lists them in that order."""
+
+    surfaces: list[Surface]
+
+    def planes_at(self, t: float) -> list[TexturedPlane]:
+        return [s.plane_at(t) for s in self.surfaces]
+
+
+def _rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """Plane → world rotation: roll about the normal, then pitch about x, then yaw about y."""
+    Ry, _ = cv2.Rodrigues(np.array([0.0, yaw, 0.0]))
+    Rx, _ = cv2.Rodrigues(np.array([pitch, 0.0, 0.0]))
+    Rz, _ = cv2.Rodrigues(np.array([0.0, 0.0, roll]))
+    return Ry @ Rx @ Rz
+
+
+def _texture_for(rng: np.random.Generator, size_m, nearest_z: float, focal_px: float) -> np.ndarray:
+    """Texture at about one texel per output pixel where the surface is nearest."""
+    texel = nearest_z / focal_px
+    wt = int(np.clip(round(size_m[0] / texel), 16, MAX_TEXTURE_SIDE))
+    ht = int(np.clip(round(size_m[1] / texel), 16, MAX_TEXTURE_SIDE))
+    return natural_texture(rng, ht, wt)
+
+
+def _background(cfg: SimConfig, rng: np.random.Generator) -> Surface:
+    # Covers ±45° horizontally and ±33° vertically: wider than the ideal view and than the raw
+    # cameras' (wider, distorted, slightly rotated) views.
+    z = rng.uniform(0.8, 0.88) * cfg.max_depth_m
+    w, h = 2.0 * z * np.tan(np.deg2rad(45)), 2.0 * z * np.tan(np.deg2rad(33))
+    R = _rotation(rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), 0.0)
+    centre = np.array([0.0, 0.0, z])
+    s = Surface(np.zeros((1, 1, 3), np.uint8), R, centre, (w, h), np.zeros(3))
+    nearest = float(s.corners0()[:, 2].min())
+    s.texture = _texture_for(rng, (w, h), nearest, cfg.focal_px)
+    return s
+
+
+def random_layout(cfg: SimConfig, rng: np.random.Generator) -> SceneLayout:
+    """Draw a layout (see module docstring); deterministic given ``rng``'s state."""
+    f, b = cfg.focal_px, cfg.baseline_m
+    background = _background(cfg, rng)
+    z_back = float(background.corners0()[:, 2].min())
+    d_near = f * b / cfg.min_depth_m
+    d_far = f * b / (0.75 * z_back)
+    K_inv = np.linalg.inv(np.array([[f, 0, (cfg.width - 1) / 2], [0, f, (cfg.height - 1) / 2],
+                                    [0, 0, 1.0]]))
+    surfaces = [background]
+    pixel_centres: list[tuple[float, float, float]] = []  # (u, v, width_px) of placed surfaces
+    for _ in range(cfg.n_surfaces):
+        disp = rng.uniform(d_far, 0.92 * d_near)
+        z = f * b / disp
+        width_px = rng.uniform(0.18, 0.45) * cfg.width
+        height_px = float(np.clip(width_px * rng.uniform(0.5, 1.5), 0.12 * cfg.height,
+                                  0.7 * cfg.height))
+        if pixel_centres and rng.random() < 0.6:
+            # next to an earlier surface, so that the two overlap in the image (occlusions)
+            pu, pv, pw = pixel_centres[rng.integers(len(pixel_centres))]
+            u = pu + rng.uniform(-0.6, 0.6) * pw
+            v = pv + rng.uniform(-0.5, 0.5) * pw
+        else:
+            u = rng.uniform(0.1, 0.9) * cfg.width
+            v = rng.uniform(0.1, 0.9) * cfg.height
+        u = float(np.clip(u, 0.05 * cfg.width, 0.95 * cfg.width))
+        v = float(np.clip(v, 0.05 * cfg.height, 0.95 * cfg.height))
+        pixel_centres.append((u, v, width_px))
+        centre = z * (K_inv @ np.array([u, v, 1.0]))
+        size = (width_px * z / f, height_px * z / f)
+        if rng.random() < 0.4:
+            R = _rotation(0.0, 0.0, rng.uniform(-0.3, 0.3))
+        else:
+            yaw = rng.choice([-1, 1]) * rng.uniform(np.deg2rad(15), np.deg2rad(50))
+            R = _rotation(yaw, rng.uniform(-0.44, 0.44), rng.uniform(-0.3, 0.3))
+        direction = rng.normal(size=3) * np.array([1.0, 0.6, 0.4])
+        direction /= np.linalg.norm(direction)
+        period = rng.uniform(6.0, 16.0)
+        amplitude = direction * cfg.drift_m_per_s * period / (2 * np.pi)
+        s = Surface(np.zeros((1, 1, 3), np.uint8), R, centre, size, amplitude, period,
+                    rng.uniform(0, 2 * np.pi))
+        # Keep every corner inside the depth range over the whole oscillation: scaling the
+        # surface about the camera centre keeps its image and moves it in depth.
+        zs = s.corners0()[:, 2]
+        near_lim = 1.02 * cfg.min_depth_m + abs(amplitude[2])
+        far_lim = 0.95 * z_back - abs(amplitude[2])
+        if zs.min() < near_lim:
+            k = near_lim / zs.min()
+            s.centre = s.centre * k
+            s.size_m = (s.size_m[0] * k, s.size_m[1] * k)
+            zs = zs * k
+        if zs.max() > far_lim:
+            # too deep a slant for the room left: make it fronto-parallel at its centre depth
+            s.R = _rotation(0.0, 0.0, 0.0)
+            s.centre[2] = min(s.centre[2], far_lim)
+            zs = s.corners0()[:, 2]
+        s.texture = _texture_for(rng, s.size_m, float(zs.min() - abs(amplitude[2])), f)
+        surfaces.append(s)
+    return SceneLayout(surfaces)
