@@ -1,0 +1,132 @@
+"""The camera interface every camera backend implements, and the frame/counter types it hands out.
+
+A camera runs its own reader thread that keeps draining the device and timestamps every grab
+(``time.monotonic_ns``); a consumer asks for a frame with :meth:`Camera.request` (non-blocking,
+returns a Future) or :meth:`Camera.read` (blocking). Only requested frames are decoded, so grabbing
+at the full frame rate stays cheap.
+"""
+
+from __future__ import annotations
+
+import abc
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Frame:
+    """One decoded frame.
+
+    image: (H, W, 3) uint8 RGB.
+    timestamp_ns: ``time.monotonic_ns()`` (or the injected clock) right after the grab returned.
+    index: running grab number of this camera (counts every grab, decoded or not).
+    """
+
+    image: np.ndarray
+    timestamp_ns: int
+    index: int
+
+
+@dataclass
+class CameraStats:
+    """Counters of one camera since it was created (they survive reconnects).
+
+    grabbed: frames dequeued with grab(); decoded: frames handed to a consumer;
+    dropped: grabbed frames nobody asked for (superseded before a consumer took them);
+    read_failures: grab()/retrieve() calls that returned nothing; reconnects: successful reopens
+    after a stall or unplug; connected: whether the device is open right now;
+    last_error: the last failure, in words (empty when none).
+    """
+
+    grabbed: int = 0
+    decoded: int = 0
+    dropped: int = 0
+    read_failures: int = 0
+    reconnects: int = 0
+    connected: bool = False
+    last_grab_ns: int | None = None
+    last_error: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, float]:
+        """Numeric counters for logs/viewer (``connected`` as 0/1)."""
+        return {
+            "grabbed": float(self.grabbed),
+            "decoded": float(self.decoded),
+            "dropped": float(self.dropped),
+            "read_failures": float(self.read_failures),
+            "reconnects": float(self.reconnects),
+            "connected": 1.0 if self.connected else 0.0,
+        }
+
+
+class Camera(abc.ABC):
+    """A camera with a reader thread. Use as a context manager or call open()/close()."""
+
+    #: view/role name this camera plays in the rig (``left``, ``center`` …)
+    name: str = "camera"
+
+    @abc.abstractmethod
+    def open(self) -> None:
+        """Open the device and start the reader thread; raise DeviceError with advice on failure."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Stop the reader thread and release the device. Safe to call twice."""
+
+    @abc.abstractmethod
+    def request(self, not_before_ns: int | None = None, skip: int = 0) -> Future[Frame]:
+        """Ask for the first frame grabbed at or after ``not_before_ns`` (default: the next grab
+        after this call), skipping ``skip`` such grabs first. Returns at once; the reader thread
+        decodes that frame and completes the Future (or fails it with DeviceError on close)."""
+
+    @abc.abstractmethod
+    def grab_times(self) -> list[int]:
+        """Timestamps (ns) of the most recent grabs, oldest first (cheap; no decoding)."""
+
+    @property
+    @abc.abstractmethod
+    def stats(self) -> CameraStats:
+        """A snapshot of the counters."""
+
+    @property
+    @abc.abstractmethod
+    def identity(self) -> str:
+        """Stable identity (by-id path, USB serial, or the recording path)."""
+
+    @property
+    @abc.abstractmethod
+    def settings(self) -> dict:
+        """What the camera reported back for each setting after opening (width, fps, exposure …)."""
+
+    @property
+    @abc.abstractmethod
+    def period_ns(self) -> int:
+        """Nominal frame period in ns (from the configured or reported fps)."""
+
+    def read(self, timeout_s: float, not_before_ns: int | None = None, skip: int = 0) -> Frame:
+        """Block until a frame as in :meth:`request` arrives; DeviceError after ``timeout_s``."""
+        from concurrent.futures import TimeoutError as FutureTimeout
+
+        from rig.errors import DeviceError
+
+        fut = self.request(not_before_ns=not_before_ns, skip=skip)
+        try:
+            return fut.result(timeout=timeout_s)
+        except FutureTimeout:
+            fut.cancel()
+            st = self.stats
+            why = f" (last error: {st.last_error})" if st.last_error else ""
+            raise DeviceError(
+                f"camera {self.name} ({self.identity}): no frame within {timeout_s:.1f} s"
+                f"{why}; check that it is plugged in and streaming (`rigd devices`)"
+            ) from None
+
+    def __enter__(self) -> Camera:
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,1 @@
+"""Fakes for device tests: frame recordings, a GRBL simulator on a pty, a fake pyusb backend."""
