@@ -1,0 +1,215 @@
+"""The loss terms of the paper, each a pure function with a thin ``nn.Module`` wrapper.
+
+Shapes: images (B, C, H, W) in [0, 1]; disparity and log σ (B, 1, H, W). Every function
+returns a scalar (mean over the batch and pixels: the paper writes sums, the mean makes λ
+independent of the crop size) and checks its shapes first with "expected …, got …" messages.
+
+- :func:`photometric_loss`: (1 − SSIM) / 2 with a 5×5 box window (L_P of one warped image).
+- :func:`uncertain_l1_loss`: √2/σ · |I_w − I_c| + log σ (L_σ of one warped image), from the
+  head's s = log σ: √2 · e^(−s) · |I_w − I_c| + s. Its minimum over σ is at σ = √2·|I_w − I_c|.
+- :func:`mutual_loss`: uncertainty-aware mutual supervision between two disparity maps
+  (L_M), threshold T_σ on σ, stop-gradient labels.
+- :func:`smoothness_loss`: edge-aware smoothness with a discontinuity penalty (L_S). The extra
+  K above the 0.5 px threshold is a constant: it raises the value, not the gradient.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+SSIM_C1 = 0.01**2  # (k1 · L)² with dynamic range L = 1
+SSIM_C2 = 0.03**2
+
+
+def _check_image(name: str, x: Tensor, channels: int | None = None) -> None:
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.ndim != 4 or (channels is not None and x.shape[1] != channels):
+        want = f"(B, {channels}, H, W)" if channels is not None else "(B, C, H, W)"
+        raise ValueError(f"{name}: expected {want}, got {tuple(x.shape)}")
+
+
+def _check_same(a_name: str, a: Tensor, b_name: str, b: Tensor) -> None:
+    if a.shape != b.shape:
+        raise ValueError(
+            f"{b_name}: expected the shape of {a_name} {tuple(a.shape)}, got {tuple(b.shape)}"
+        )
+
+
+def _check_map(name: str, m: Tensor, ref: Tensor) -> None:
+    _check_image(name, m, 1)
+    want = (ref.shape[0], 1, *ref.shape[2:])
+    if tuple(m.shape) != want:
+        raise ValueError(f"{name}: expected {want}, got {tuple(m.shape)}")
+
+
+def _masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
+    if mask is None:
+        return x.mean()
+    m = mask.to(x.dtype).expand_as(x)
+    return (x * m).sum() / m.sum().clamp_min(1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# SSIM / L_P
+
+
+def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float = SSIM_C2) -> Tensor:
+    """Per-pixel SSIM (B, C, H, W) of two images, box window ``window``×``window`` (odd),
+    reflection padding so the map keeps the input size."""
+    _check_image("x", x)
+    _check_same("x", x, "y", y)
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"window: expected an odd size ≥ 1, got {window}")
+    pad = window // 2
+    if min(x.shape[-2:]) <= pad:
+        raise ValueError(f"x: expected H, W > {pad} for a {window}×{window} window, got {tuple(x.shape)}")
+
+    def mean(t: Tensor) -> Tensor:
+        return F.avg_pool2d(F.pad(t, (pad, pad, pad, pad), mode="reflect"), window, 1)
+
+    mx, my = mean(x), mean(y)
+    sxx = mean(x * x) - mx * mx
+    syy = mean(y * y) - my * my
+    sxy = mean(x * y) - mx * my
+    num = (2 * mx * my + c1) * (2 * sxy + c2)
+    den = (mx * mx + my * my + c1) * (sxx + syy + c2)
+    return num / den
+
+
+def photometric_loss(warped: Tensor, target: Tensor, window: int = 5,
+                     mask: Tensor | None = None) -> Tensor:
+    """L_P = mean of (1 − SSIM(warped, target)) / 2, clamped to [0, 1] per pixel.
+    warped, target: (B, C, H, W); mask: optional (B, 1, H, W) bool of pixels to count."""
+    _check_image("warped", warped)
+    _check_same("warped", warped, "target", target)
+    if mask is not None:
+        _check_map("mask", mask, warped)
+    loss = ((1.0 - ssim(warped, target, window)) / 2.0).clamp(0.0, 1.0)
+    return _masked_mean(loss, mask)
+
+
+# ---------------------------------------------------------------------------------------------
+# L_σ
+
+
+def uncertain_l1_loss(warped: Tensor, target: Tensor, log_sigma: Tensor,
+                      mask: Tensor | None = None) -> Tensor:
+    """L_σ = mean of √2 · e^(−s) · |warped − target| + s, s = log σ (B, 1, H, W); the residual
+    is averaged over colour channels first (one σ per pixel)."""
+    _check_image("warped", warped)
+    _check_same("warped", warped, "target", target)
+    _check_map("log_sigma", log_sigma, warped)
+    if mask is not None:
+        _check_map("mask", mask, warped)
+    resid = (warped - target).abs().mean(1, keepdim=True)
+    loss = math.sqrt(2.0) * torch.exp(-log_sigma) * resid + log_sigma
+    return _masked_mean(loss, mask)
+
+
+# ---------------------------------------------------------------------------------------------
+# L_M
+
+
+def mutual_loss(disp_a: Tensor, log_sigma_a: Tensor, disp_b: Tensor, log_sigma_b: Tensor,
+                t_sigma: float = math.e, uncertainty_aware: bool = True) -> Tensor:
+    """Mutual supervision between two disparity maps of the center view, in the same units.
+
+    With σ = e^s and threshold T_σ, per pixel:
+      both confident (σ_a, σ_b < T_σ)   → |D_a − D_b|
+      a uncertain, b confident          → |D_a − sg(D_b)|   (b's map is a fixed label)
+      b uncertain, a confident          → |D_b − sg(D_a)|
+      both uncertain                    → 0
+    ``uncertainty_aware=False`` is the ablation "w/o uncertainty": |D_a − D_b| everywhere.
+    The mean runs over all pixels (pixels without a term count as 0).
+    """
+    _check_image("disp_a", disp_a, 1)
+    for name, t in (("log_sigma_a", log_sigma_a), ("disp_b", disp_b), ("log_sigma_b", log_sigma_b)):
+        _check_map(name, t, disp_a)
+    if not uncertainty_aware:
+        return (disp_a - disp_b).abs().mean()
+    log_t = math.log(t_sigma)
+    ua = (log_sigma_a >= log_t).detach()
+    ub = (log_sigma_b >= log_t).detach()
+    both = ~ua & ~ub
+    a_learns = ua & ~ub
+    b_learns = ub & ~ua
+    zero = torch.zeros((), dtype=disp_a.dtype, device=disp_a.device)
+    loss = torch.where(both, (disp_a - disp_b).abs(), zero)
+    loss = loss + torch.where(a_learns, (disp_a - disp_b.detach()).abs(), zero)
+    loss = loss + torch.where(b_learns, (disp_b - disp_a.detach()).abs(), zero)
+    return loss.mean()
+
+
+# ---------------------------------------------------------------------------------------------
+# L_S
+
+
+def smoothness_loss(disp: Tensor, image: Tensor, k: float = 10.0, threshold: float = 0.5,
+                    gamma: float = 10.0) -> Tensor:
+    """L_S of one disparity map: mean f_x(D)·e^(−γ|∂x I|) + mean f_y(D)·e^(−γ|∂y I|) with
+    f(D) = |∂D| + K·[|∂D| > threshold]; |∂I| is the mean absolute colour difference.
+    disp: (B, 1, H, W) px; image: (B, C, H, W) the reference (center) image."""
+    _check_image("image", image)
+    _check_map("disp", disp, image)
+    dx = (disp[..., :, 1:] - disp[..., :, :-1]).abs()
+    dy = (disp[..., 1:, :] - disp[..., :-1, :]).abs()
+    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
+    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
+
+    def f(d: Tensor) -> Tensor:
+        return d + k * (d > threshold).to(d.dtype)
+
+    return (f(dx) * torch.exp(-gamma * ix)).mean() + (f(dy) * torch.exp(-gamma * iy)).mean()
+
+
+# ---------------------------------------------------------------------------------------------
+# module wrappers
+
+
+class SSIMLoss(nn.Module):
+    """Module form of :func:`photometric_loss`."""
+
+    def __init__(self, window: int = 5):
+        super().__init__()
+        self.window = window
+
+    def forward(self, warped: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+        return photometric_loss(warped, target, self.window, mask)
+
+
+class UncertainL1Loss(nn.Module):
+    """Module form of :func:`uncertain_l1_loss`."""
+
+    def forward(self, warped: Tensor, target: Tensor, log_sigma: Tensor,
+                mask: Tensor | None = None) -> Tensor:
+        return uncertain_l1_loss(warped, target, log_sigma, mask)
+
+
+class MutualLoss(nn.Module):
+    """Module form of :func:`mutual_loss`."""
+
+    def __init__(self, t_sigma: float = math.e, uncertainty_aware: bool = True):
+        super().__init__()
+        self.t_sigma = t_sigma
+        self.uncertainty_aware = uncertainty_aware
+
+    def forward(self, disp_a: Tensor, log_sigma_a: Tensor, disp_b: Tensor,
+                log_sigma_b: Tensor) -> Tensor:
+        return mutual_loss(disp_a, log_sigma_a, disp_b, log_sigma_b, self.t_sigma,
+                           self.uncertainty_aware)
+
+
+class SmoothnessLoss(nn.Module):
+    """Module form of :func:`smoothness_loss`."""
+
+    def __init__(self, k: float = 10.0, threshold: float = 0.5, gamma: float = 10.0):
+        super().__init__()
+        self.k, self.threshold, self.gamma = k, threshold, gamma
+
+    def forward(self, disp: Tensor, image: Tensor) -> Tensor:
+        return smoothness_loss(disp, image, self.k, self.threshold, self.gamma)

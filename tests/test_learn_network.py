@@ -1,0 +1,156 @@
+"""The network: cost volume, regression, view transforms, padding, presets."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from online.network import (
+    PRESETS,
+    MultiscopicNet,
+    NetPreset,
+    concat_cost_volume,
+    get_preset,
+    match,
+    match_many,
+    soft_argmin,
+    with_max_disp,
+)
+from rig.errors import ConfigError
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    n = MultiscopicNet(with_max_disp("small", 16)).eval()
+    return n
+
+
+def _imgs(seed, shape=(1, 3, 32, 48)):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(*shape, generator=g)
+
+
+def test_cost_volume_pairs_center_u_with_right_u_minus_d():
+    fc = torch.arange(10.0).view(1, 1, 1, 10)
+    fr = 100 + torch.arange(10.0).view(1, 1, 1, 10)
+    cost = concat_cost_volume(fc, fr, 4)
+    assert cost.shape == (1, 2, 4, 1, 10)
+    assert cost[0, 0, 3, 0].tolist() == fc[0, 0, 0].tolist()
+    assert cost[0, 1, 3, 0, 3:].tolist() == fr[0, 0, 0, :7].tolist()
+    assert cost[0, 1, 3, 0, :3].tolist() == [0.0, 0.0, 0.0]
+
+
+def test_soft_argmin_of_a_peaked_cost():
+    cost = torch.full((2, 8, 3, 3), -50.0)
+    cost[0, 5] = 50.0
+    cost[1, 2] = 50.0
+    cost[1, 3] = 50.0  # two equal peaks → their mean
+    d = soft_argmin(cost)
+    assert torch.allclose(d[0], torch.full((1, 3, 3), 5.0))
+    assert torch.allclose(d[1], torch.full((1, 3, 3), 2.5))
+
+
+def test_forward_range_and_shape(net):
+    d, s = net(_imgs(0), _imgs(1))
+    assert d.shape == s.shape == (1, 1, 32, 48)
+    assert d.min() >= 0 and d.max() <= 16
+    assert s.abs().max() <= 6.0
+
+
+def test_forward_rejects_bad_sizes(net):
+    with pytest.raises(ValueError, match=r"expected H and W multiples of 16, got 30×48"):
+        net(_imgs(0, (1, 3, 30, 48)), _imgs(1, (1, 3, 30, 48)))
+    with pytest.raises(ValueError, match="expected center and right"):
+        net(_imgs(0), _imgs(1, (1, 3, 32, 64)))
+
+
+def test_left_is_the_mirrored_right_pair(net):
+    c, left = _imgs(0), _imgs(1)
+    d, s = match(net, c, left, "left")
+    dr, sr = net(c.flip(-1), left.flip(-1))
+    torch.testing.assert_close(d, dr.flip(-1))
+    torch.testing.assert_close(s, sr.flip(-1))
+
+
+def test_bottom_and_top_are_transposed_pairs(net):
+    c, side = _imgs(0, (1, 3, 48, 32)), _imgs(1, (1, 3, 48, 32))
+    d, _ = match(net, c, side, "bottom")
+    dt, _ = net(c.transpose(-1, -2), side.transpose(-1, -2))
+    torch.testing.assert_close(d, dt.transpose(-1, -2))
+    d, _ = match(net, c, side, "top")
+    dt, _ = net(c.transpose(-1, -2).flip(-1), side.transpose(-1, -2).flip(-1))
+    torch.testing.assert_close(d, dt.flip(-1).transpose(-1, -2))
+
+
+def test_match_pads_any_size_and_crops_back(net):
+    c, r = _imgs(0, (1, 3, 30, 41)), _imgs(1, (1, 3, 30, 41))
+    d, s = match(net, c, r, "right")
+    assert d.shape == s.shape == (1, 1, 30, 41)
+    pad = torch.nn.functional.pad
+    dp, _ = net(pad(c, (0, 7, 0, 2), mode="replicate"), pad(r, (0, 7, 0, 2), mode="replicate"))
+    torch.testing.assert_close(d, dp[..., :30, :41])
+
+
+def test_match_many_equals_separate_matches(net):
+    c, r, left = _imgs(0), _imgs(1), _imgs(2)
+    both = match_many(net, c, {"right": r, "left": left})
+    for view, side in (("right", r), ("left", left)):
+        d, s = match(net, c, side, view)
+        torch.testing.assert_close(both[view][0], d, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(both[view][1], s, atol=1e-5, rtol=1e-5)
+
+
+def test_match_rejects_mismatched_views(net):
+    with pytest.raises(ValueError, match="expected view 'right' of the center's shape"):
+        match(net, _imgs(0), _imgs(1, (1, 3, 32, 40)), "right")
+    with pytest.raises(ValueError, match="expected a side view"):
+        match(net, _imgs(0), _imgs(1), "front")
+
+
+def test_matching_a_known_shift_after_a_few_steps_of_supervision():
+    # the regression path can express a disparity: a few supervised steps on a constant shift
+    torch.manual_seed(0)
+    n = MultiscopicNet(with_max_disp("small", 16))
+    opt = torch.optim.Adam(n.parameters(), 3e-3)
+    g = torch.Generator().manual_seed(5)
+    c = torch.rand(2, 3, 32, 64, generator=g)
+    r = torch.roll(c, -6, dims=-1)
+    for _ in range(30):
+        d, _ = n(c, r)
+        loss = (d[..., 8:] - 6.0).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    n.eval()
+    with torch.no_grad():
+        d, _ = n(c, r)
+    assert (d[..., 8:] - 6.0).abs().mean() < 1.0
+
+
+def test_presets():
+    assert set(PRESETS) >= {"paper", "small"}
+    paper = PRESETS["paper"]
+    assert paper.max_disp == 192 and paper.upsample == "cost"
+    assert paper.conv2 == (64, 16) and paper.spp_pools == (64, 32, 16, 8) and paper.fusion[1] == 32
+    assert PRESETS["small"].max_disp == 64 and PRESETS["small"].upsample == "disparity"
+    n = MultiscopicNet("paper")
+    assert len(n.features.conv2) == 16 and len(n.hourglasses) == 2
+    assert n.uncertainty.in_channels == 192  # 3×3 conv over the upsampled D×H×W cost
+    small_params = sum(p.numel() for p in MultiscopicNet("small").parameters())
+    assert small_params < sum(p.numel() for p in n.parameters()) / 5
+    with pytest.raises(ConfigError, match="expected one of"):
+        get_preset("huge")
+    with pytest.raises(ConfigError, match="multiple of 16"):
+        NetPreset(name="x", max_disp=20)
+
+
+def test_paper_preset_runs_on_a_tiny_input():
+    torch.manual_seed(0)
+    n = MultiscopicNet(with_max_disp("paper", 32)).eval()
+    with torch.no_grad():
+        d, s = n(_imgs(0, (1, 3, 32, 32)), _imgs(1, (1, 3, 32, 32)))
+    assert d.shape == (1, 1, 32, 32) and 0 <= d.min() and d.max() <= 32
+    assert torch.isfinite(s).all()
