@@ -1,0 +1,473 @@
+"""Rerun streaming on its own thread, behind a bounded queue that never blocks its callers.
+
+Training and capture hand :class:`StreamFrame` objects to :meth:`RerunStream.submit`, which
+returns at once: when the queue is full the *oldest* queued frame is dropped and counted, so a
+slow viewer costs frames, never steps. The streaming thread does all the work (colour maps,
+back-projection, the Rerun calls).
+
+Sinks (``StreamConfig.sink``):
+
+- ``save``: an ``.rrd`` file (``RecordingStream.save``, with the default blueprint in the file);
+- ``connect``: a running viewer at ``url``. rerun-sdk 0.41 blocks ~5 s in ``connect_grpc`` when
+  nothing listens and then drops the data silently, so the thread first *probes* the viewer's
+  TCP port (cheap, 0.2 s timeout); while the probe fails frames are dropped and counted
+  (``dropped_offline``), and once it answers again the thread reconnects and re-sends the static
+  data (camera model, blueprint), so a viewer that comes back gets the stream again;
+- ``serve``: launches the ``rerun`` CLI from the same wheel as a web viewer bound to
+  ``bind`` (loopback unless configured: the SDK's own ``serve_grpc``/``serve_web_viewer`` bind
+  every interface in this version) and streams to it as ``connect`` does;
+- ``none``: frames are counted and discarded.
+
+Entity tree (all under one recording; timelines ``step`` and ``capture_time``):
+
+- ``rig/<view>``: rectified input images (Image);
+- ``disparity``: colourized center disparity (Image, turbo map over [0, max_disp] px);
+- ``uncertainty``: colourized σ = exp(log σ) of the photometric residual (Image, magma);
+- ``world/camera``: Pinhole of the center camera (static, RDF), ``world/camera/depth``: depth
+  f·b/d in metres (DepthImage), ``world/points``: coloured point cloud (Points3D, camera frame);
+- ``loss/<term>``, ``train/steps_per_s``, ``capture/fps``, ``capture/skew_ms``,
+  ``drops/<counter>``, ``buffer/fill``, ``eval/epe``, ``eval/bad2``: scalars (Scalars).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import urlparse
+
+import cv2
+import numpy as np
+
+from rig.errors import ConfigError, DeviceError
+
+log = logging.getLogger("rigd.stream")
+
+SINKS = ("none", "save", "connect", "serve")
+MIN_DISPARITY_PX = 0.5  # below this, depth f·b/d is beyond any scene of interest: left unknown
+
+
+@dataclass
+class StreamConfig:
+    """Where and how to stream. Units: seconds, px."""
+
+    sink: str = "none"
+    path: str = "rigd.rrd"
+    url: str = "rerun+http://127.0.0.1:9876/proxy"
+    bind: str = "127.0.0.1"
+    port: int = 9876
+    web_port: int = 9090
+    queue_size: int = 8
+    probe_interval_s: float = 1.0
+    points_stride: int = 2  # point cloud keeps every n-th pixel per axis
+    max_disp: float = 64.0  # colour-map range of the disparity image (px)
+    app_id: str = "rigd"
+    recording_id: str | None = None
+    views: tuple[str, ...] = ("left", "center", "right")
+
+    def __post_init__(self) -> None:
+        if self.sink not in SINKS:
+            raise ConfigError(f"rerun sink: expected one of {list(SINKS)}, got {self.sink!r}")
+        if self.queue_size < 1:
+            raise ConfigError(f"rerun queue size: expected ≥ 1, got {self.queue_size}")
+
+
+@dataclass
+class StreamFrame:
+    """One thing to show. Any field may be missing (a stats-only frame has no images).
+
+    step: training step (the ``step`` timeline); capture_time_s: wall-clock of the scene (s).
+    images: view → (H, W, 3) uint8 RGB rectified image.
+    disparity: (H, W) float32 center disparity in px for the reference baseline.
+    log_sigma: (H, W) float32 log σ of the photometric residual.
+    focal_px, baseline_m: rectified focal length and reference baseline (for depth).
+    scalars: entity path → value (``loss/total``, ``eval/epe`` …).
+    grab_ns: ``time.monotonic_ns()`` at grab of the scene (end-to-end latency).
+    """
+
+    step: int
+    capture_time_s: float | None = None
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    disparity: np.ndarray | None = None
+    log_sigma: np.ndarray | None = None
+    focal_px: float = 0.0
+    baseline_m: float = 0.0
+    scalars: dict[str, float] = field(default_factory=dict)
+    grab_ns: int | None = None
+
+
+# -- pure helpers ------------------------------------------------------------------------------
+def colorize(values: np.ndarray, lo: float, hi: float, cmap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
+    """(H, W) float → (H, W, 3) uint8 RGB through an OpenCV colour map over [lo, hi];
+    non-finite values are black."""
+    v = np.asarray(values, np.float32)
+    finite = np.isfinite(v)
+    scaled = np.clip((np.where(finite, v, lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+    bgr = cv2.applyColorMap((scaled * 255).astype(np.uint8), cmap)
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    rgb[~finite] = 0
+    return rgb
+
+
+def depth_from_disparity(disparity: np.ndarray, focal_px: float, baseline_m: float) -> np.ndarray:
+    """(H, W) depth in metres, Z = f·b / d; 0 (unknown) where d < MIN_DISPARITY_PX or not finite."""
+    d = np.asarray(disparity, np.float32)
+    ok = np.isfinite(d) & (d >= MIN_DISPARITY_PX)
+    out = np.zeros_like(d)
+    out[ok] = focal_px * baseline_m / d[ok]
+    return out
+
+
+def point_cloud(
+    depth: np.ndarray, image: np.ndarray, focal_px: float, stride: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project a (H, W) depth map (m) of a pinhole camera (principal point at the centre)
+    to (N, 3) float32 camera-frame points (x right, y down, z forward) and (N, 3) uint8 colours,
+    keeping every ``stride``-th pixel per axis with known depth."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h:stride, 0:w:stride]
+    z = depth[v, u]
+    ok = z > 0
+    z, u, v = z[ok], u[ok].astype(np.float32), v[ok].astype(np.float32)
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    pts = np.stack([(u - cx) * z / focal_px, (v - cy) * z / focal_px, z], axis=1)
+    return pts.astype(np.float32), image[v.astype(int), u.astype(int)]
+
+
+def url_endpoint(url: str) -> tuple[str, int]:
+    """(host, port) of a ``rerun+http://host:port/proxy`` URL (port 9876 when absent)."""
+    p = urlparse(url.replace("rerun+", "", 1))
+    if not p.hostname:
+        raise ConfigError(f"rerun url: expected rerun+http://HOST:PORT/proxy, got {url!r}")
+    return p.hostname, p.port or 9876
+
+
+def port_open(host: str, port: int, timeout: float = 0.2) -> bool:
+    """True when a TCP connect to (host, port) succeeds within ``timeout`` s."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def is_loopback(host: str) -> bool:
+    return host in ("localhost", "::1") or host.startswith("127.")
+
+
+def rerun_executable() -> str | None:
+    """The viewer binary shipped in the rerun-sdk wheel (``rerun_cli/rerun``), else ``rerun`` on
+    PATH. The PATH entry is often a wrapper that starts the binary as a child process, which a
+    terminate() of the wrapper would orphan; the binary itself is stopped cleanly."""
+    override = os.environ.get("RERUN_CLI_PATH")
+    if override:
+        return override
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    return shutil.which("rerun")
+
+
+def default_blueprint(views: tuple[str, ...] = ("left", "center", "right")):
+    """The layout a viewer opens with: inputs and outputs on the left, 3D in the middle,
+    time series on the right."""
+    import rerun.blueprint as rrb
+
+    sides = [v for v in views if v != "center"]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Tabs(
+                    rrb.Spatial2DView(origin="rig/center", name="center"),
+                    *[rrb.Spatial2DView(origin=f"rig/{v}", name=v) for v in sides],
+                ),
+                rrb.Spatial2DView(origin="disparity", name="disparity"),
+                rrb.Spatial2DView(origin="uncertainty", name="uncertainty σ"),
+            ),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="point cloud"),
+                rrb.Spatial2DView(origin="world/camera/depth", name="depth (m)"),
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="loss", name="loss"),
+                rrb.TimeSeriesView(origin="eval", name="EPE / Bad-2 (sim)"),
+                rrb.TimeSeriesView(origin="train", name="steps/s"),
+                rrb.TimeSeriesView(origin="capture", name="capture"),
+                rrb.TimeSeriesView(origin="drops", name="drops"),
+                rrb.TimeSeriesView(origin="buffer", name="buffer fill"),
+            ),
+            column_shares=[2, 2, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
+class RerunStream:
+    """The streaming thread and its bounded queue. ``start()``, ``submit()``…, ``close()``."""
+
+    def __init__(self, cfg: StreamConfig):
+        self.cfg = cfg
+        self._queue: collections.deque[StreamFrame] = collections.deque()
+        self._cv = threading.Condition()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._rec = None
+        self._viewer: subprocess.Popen | None = None
+        self._connected = False
+        self._last_probe = 0.0
+        self._last_camera: tuple | None = None
+        self.submitted = 0
+        self.logged = 0
+        self.dropped_queue = 0  # dropped because the thread fell behind (slow viewer)
+        self.dropped_offline = 0  # dropped because the viewer was gone
+        self.errors = 0
+        self.connects = 0
+        self.disconnects = 0
+        self.last_log_ns: int | None = None  # monotonic time of the latest frame's log call
+        self.last_latency_s: float | None = None  # grab → log call of the latest image frame
+        if cfg.sink in ("connect", "serve"):
+            self._host, self._port = (
+                url_endpoint(cfg.url) if cfg.sink == "connect" else (self._serve_host(), cfg.port)
+            )
+
+    # -- public API ----------------------------------------------------------------------------
+    def start(self) -> RerunStream:
+        import rerun as rr
+
+        self._rec = rr.RecordingStream(self.cfg.app_id, recording_id=self.cfg.recording_id)
+        if self.cfg.sink == "save":
+            # The blueprint must go to save(): one given only to init() is not written.
+            self._rec.save(self.cfg.path, default_blueprint=default_blueprint(self.cfg.views))
+            self._connected = True
+            log.info("rerun: recording to %s", self.cfg.path)
+        elif self.cfg.sink == "serve":
+            self._launch_viewer()
+        elif self.cfg.sink == "connect":
+            log.info("rerun: streaming to %s (reconnects when the viewer is up)", self.cfg.url)
+        self._thread = threading.Thread(target=self._run, name="rerun-stream", daemon=True)
+        self._thread.start()
+        return self
+
+    @property
+    def enabled(self) -> bool:
+        return self.cfg.sink != "none"
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    def submit(self, frame: StreamFrame) -> bool:
+        """Queue ``frame`` without blocking; False when an older frame had to be dropped."""
+        self.submitted += 1
+        if not self.enabled:
+            return True
+        with self._cv:
+            dropped = len(self._queue) >= self.cfg.queue_size
+            if dropped:
+                self._queue.popleft()
+                self.dropped_queue += 1
+            self._queue.append(frame)
+            self._cv.notify()
+        return not dropped
+
+    @property
+    def dropped(self) -> int:
+        return self.dropped_queue + self.dropped_offline
+
+    def stats(self) -> dict[str, float]:
+        return {
+            "stream_submitted": float(self.submitted),
+            "stream_logged": float(self.logged),
+            "stream_dropped_queue": float(self.dropped_queue),
+            "stream_dropped_offline": float(self.dropped_offline),
+            "stream_errors": float(self.errors),
+            "stream_connects": float(self.connects),
+            "stream_disconnects": float(self.disconnects),
+            "stream_queue": float(len(self._queue)),
+        }
+
+    def close(self, timeout_s: float = 3.0) -> None:
+        """Log what is queued (within ``timeout_s``), flush and close the sink, stop a served
+        viewer. Safe to call twice."""
+        deadline = time.monotonic() + timeout_s
+        if self._thread is not None:
+            with self._cv:
+                while self._queue and self._thread.is_alive() and time.monotonic() < deadline:
+                    self._cv.wait(0.05)
+            self._stop.set()
+            with self._cv:
+                self._cv.notify_all()
+            self._thread.join(max(0.1, deadline - time.monotonic()))
+            self._thread = None
+        if self._rec is not None:
+            rec, self._rec = self._rec, None
+            if self._connected or self.cfg.sink == "save":
+                try:
+                    rec.flush(timeout_sec=max(0.1, min(2.0, deadline - time.monotonic())))
+                except Exception as e:  # the SDK raises RuntimeError when a viewer is gone
+                    log.warning("rerun: flush failed: %s", e)
+            # disconnect() can block ~5 s on a gone viewer: do it off the caller's path.
+            t = threading.Thread(target=_quiet_disconnect, args=(rec,), daemon=True)
+            t.start()
+            t.join(1.0 if self.cfg.sink != "save" else 5.0)
+        if self._viewer is not None:
+            _stop_group(self._viewer)
+            self._viewer = None
+
+    # -- sinks ---------------------------------------------------------------------------------
+    def _serve_host(self) -> str:
+        return "127.0.0.1" if self.cfg.bind in ("0.0.0.0", "::", "") else self.cfg.bind
+
+    def _launch_viewer(self) -> None:
+        exe = rerun_executable()
+        if exe is None:
+            raise DeviceError(
+                "rerun serve: the `rerun` command (from rerun-sdk) is not on PATH; "
+                "install rerun-sdk in this environment or use --rerun save FILE.rrd"
+            )
+        if not is_loopback(self.cfg.bind):
+            log.warning("rerun: serving on %s (not loopback) as configured", self.cfg.bind)
+        cmd = [
+            exe, "--serve-web", "--bind", self.cfg.bind, "--port", str(self.cfg.port),
+            "--web-viewer-port", str(self.cfg.web_port),
+        ]
+        env = dict(os.environ, RERUN_ANALYTICS="0")
+        # its own process group, so that stopping it also stops any child it starts
+        self._viewer = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            env=env, start_new_session=True,
+        )
+        deadline = time.monotonic() + 10.0
+        while not port_open(self._host, self._port):
+            if self._viewer.poll() is not None or time.monotonic() > deadline:
+                self._viewer.kill()
+                raise DeviceError(
+                    f"rerun serve: the web viewer did not start on {self.cfg.bind}:{self.cfg.port}"
+                    f" (exit {self._viewer.poll()}); is the port taken? set rerun.port"
+                )
+            time.sleep(0.1)
+        self.cfg.url = f"rerun+http://{self._host}:{self._port}/proxy"
+        log.info(
+            "rerun: web viewer at http://%s:%d/?url=%s", self._host, self.cfg.web_port,
+            self.cfg.url.replace(":", "%3A").replace("/", "%2F").replace("+", "%2B"),
+        )
+
+    def _check_link(self) -> None:
+        """For network sinks: probe the viewer; connect when it appears, mark it gone when not."""
+        if self.cfg.sink not in ("connect", "serve"):
+            return
+        now = time.monotonic()
+        if now - self._last_probe < self.cfg.probe_interval_s:
+            return
+        self._last_probe = now
+        up = port_open(self._host, self._port)
+        if up and not self._connected:
+            self._rec.connect_grpc(self.cfg.url, default_blueprint=default_blueprint(self.cfg.views))
+            self._connected = True
+            self._last_camera = None  # re-send static data to the new viewer
+            self.connects += 1
+            log.info("rerun: viewer at %s connected (connection %d)", self.cfg.url, self.connects)
+        elif not up and self._connected:
+            self._connected = False
+            self.disconnects += 1
+            log.warning("rerun: viewer at %s gone; dropping frames until it is back", self.cfg.url)
+
+    # -- the thread ----------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                if not self._queue:
+                    if self._stop.is_set():
+                        return
+                    self._cv.wait(0.2)
+                frame = self._queue.popleft() if self._queue else None
+                self._cv.notify_all()
+            try:
+                self._check_link()
+            except Exception as e:
+                self.errors += 1
+                log.warning("rerun: connection check failed: %s", e)
+            if frame is None:
+                continue
+            if not self._connected:
+                self.dropped_offline += 1
+                continue
+            try:
+                self._log_frame(frame)
+                self.logged += 1
+            except Exception as e:  # a broken frame or a dying sink must not end the thread
+                self.errors += 1
+                log.warning("rerun: logging frame at step %d failed: %s", frame.step, e)
+
+    def _log_frame(self, f: StreamFrame) -> None:
+        import rerun as rr
+
+        rec = self._rec
+        rec.set_time("step", sequence=int(f.step))
+        if f.capture_time_s is not None:
+            rec.set_time("capture_time", timestamp=float(f.capture_time_s))
+        for view, img in f.images.items():
+            rec.log(f"rig/{view}", rr.Image(img))
+        if f.disparity is not None:
+            d = f.disparity
+            rec.log("disparity", rr.Image(colorize(d, 0.0, self.cfg.max_disp)))
+            if f.log_sigma is not None:
+                sigma = np.exp(np.asarray(f.log_sigma, np.float32))
+                hi = float(np.percentile(sigma, 99)) if sigma.size else 1.0
+                rec.log("uncertainty", rr.Image(colorize(sigma, 0.0, hi, cv2.COLORMAP_MAGMA)))
+            if f.focal_px > 0 and f.baseline_m > 0:
+                h, w = d.shape
+                cam = (f.focal_px, w, h)
+                if cam != self._last_camera:
+                    rec.log(
+                        "world/camera",
+                        rr.Pinhole(focal_length=f.focal_px, width=w, height=h,
+                                   camera_xyz=rr.ViewCoordinates.RDF),
+                        static=True,
+                    )
+                    self._last_camera = cam
+                depth = depth_from_disparity(d, f.focal_px, f.baseline_m)
+                rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0))
+                colour = f.images.get("center")
+                if colour is not None and colour.shape[:2] == d.shape:
+                    pts, cols = point_cloud(depth, colour, f.focal_px, self.cfg.points_stride)
+                    rec.log("world/points", rr.Points3D(pts, colors=cols, radii=0.004))
+        for path, value in f.scalars.items():
+            rec.log(path, rr.Scalars(float(value)))
+        self.last_log_ns = time.monotonic_ns()
+        if f.grab_ns is not None and f.images:
+            self.last_latency_s = (self.last_log_ns - f.grab_ns) / 1e9
+
+
+def _stop_group(p: subprocess.Popen) -> None:
+    """SIGTERM the viewer's process group, SIGKILL it after 2 s."""
+    for sig, wait in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+        try:
+            os.killpg(p.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            p.wait(wait)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def _quiet_disconnect(rec) -> None:
+    try:
+        rec.disconnect()
+    except Exception as e:
+        log.debug("rerun: disconnect: %s", e)

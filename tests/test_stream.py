@@ -1,0 +1,197 @@
+"""Rerun streaming: pure helpers, a saved recording read back, a bounded queue that drops
+instead of blocking, and a viewer that is absent, comes, goes and comes back."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from online.stream import (
+    RerunStream,
+    StreamConfig,
+    StreamFrame,
+    colorize,
+    depth_from_disparity,
+    point_cloud,
+    port_open,
+    rerun_executable,
+    url_endpoint,
+)
+from rig.errors import ConfigError
+from tests.rrd import read_rrd
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _frame(step: int, h: int = 12, w: int = 16, d: float = 8.0) -> StreamFrame:
+    rng = np.random.default_rng(step)
+    return StreamFrame(
+        step=step,
+        capture_time_s=1_700_000_000.0 + step,
+        images={v: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for v in ("left", "center", "right")},
+        disparity=np.full((h, w), d, np.float32),
+        log_sigma=np.zeros((h, w), np.float32),
+        focal_px=100.0,
+        baseline_m=0.04,
+        scalars={"loss/total": 1.0 / (step + 1), "eval/epe": 0.5 * step},
+        grab_ns=time.monotonic_ns(),
+    )
+
+
+# -- pure helpers --------------------------------------------------------------------------
+def test_depth_is_focal_times_baseline_over_disparity_and_unknown_below_half_a_pixel():
+    d = np.array([[8.0, 0.2], [np.nan, 40.0]], np.float32)
+    z = depth_from_disparity(d, 100.0, 0.04)
+    np.testing.assert_allclose(z, [[0.5, 0.0], [0.0, 0.1]], rtol=1e-6)
+
+
+def test_point_cloud_back_projects_through_the_pinhole():
+    depth = np.zeros((5, 7), np.float32)
+    depth[2, 3] = 2.0  # the principal point: straight ahead
+    depth[0, 6] = 1.0  # top-right corner
+    img = np.zeros((5, 7, 3), np.uint8)
+    img[0, 6] = (10, 20, 30)
+    pts, cols = point_cloud(depth, img, focal_px=10.0)
+    assert pts.shape == (2, 3)
+    np.testing.assert_allclose(pts[0], [(6 - 3) * 1.0 / 10, (0 - 2) * 1.0 / 10, 1.0])
+    np.testing.assert_allclose(pts[1], [0.0, 0.0, 2.0])
+    assert cols[0].tolist() == [10, 20, 30]
+
+
+def test_colorize_maps_range_ends_and_blacks_out_nonfinite():
+    c = colorize(np.array([[0.0, 10.0, np.inf]], np.float32), 0.0, 10.0)
+    assert c.shape == (1, 3, 3) and c.dtype == np.uint8
+    assert not np.array_equal(c[0, 0], c[0, 1])
+    assert c[0, 2].tolist() == [0, 0, 0]
+
+
+def test_bad_sink_and_url_are_config_errors():
+    with pytest.raises(ConfigError, match="rerun sink"):
+        StreamConfig(sink="tv")
+    with pytest.raises(ConfigError, match="rerun url"):
+        url_endpoint("nonsense")
+    assert url_endpoint("rerun+http://127.0.0.1:9877/proxy") == ("127.0.0.1", 9877)
+
+
+# -- save sink -----------------------------------------------------------------------------
+def test_saved_recording_holds_entities_values_and_blueprint(tmp_path):
+    path = tmp_path / "s.rrd"
+    s = RerunStream(StreamConfig(sink="save", path=str(path), queue_size=16)).start()
+    for i in range(3):
+        s.submit(_frame(i))
+    s.close()
+    assert s.logged == 3 and s.dropped == 0
+    rec = read_rrd(path)
+    for e in ("/rig/center", "/rig/left", "/rig/right", "/disparity", "/uncertainty",
+              "/world/camera", "/world/camera/depth", "/world/points", "/loss/total", "/eval/epe"):
+        assert e in rec.entities, e
+    assert rec.scalars("/eval/epe") == {0: 0.0, 1: 0.5, 2: 1.0}
+    assert rec.image_sizes("/rig/center") == [(12, 16, 3)] * 3
+    depth = rec.depth_images("/world/camera/depth")
+    np.testing.assert_allclose(depth[0], np.full((12, 16), 100.0 * 0.04 / 8.0), rtol=1e-6)
+    assert rec.has_blueprint
+
+
+# -- bounded queue ---------------------------------------------------------------------------
+def test_slow_viewer_drops_frames_and_never_blocks_the_caller(tmp_path, monkeypatch):
+    s = RerunStream(StreamConfig(sink="save", path=str(tmp_path / "slow.rrd"), queue_size=2))
+    gate = threading.Event()
+    real = s._log_frame
+
+    def slow(frame):
+        gate.wait(5)
+        real(frame)
+
+    monkeypatch.setattr(s, "_log_frame", slow)
+    s.start()
+    results = [s.submit(_frame(i)) for i in range(20)]  # returns at once though nothing logs
+    assert s.dropped_queue >= 17 and results.count(False) == s.dropped_queue
+    gate.set()
+    s.close()
+    assert s.logged + s.dropped_queue == 20
+    # the newest frames survived, the oldest were dropped
+    assert 19 in read_rrd(tmp_path / "slow.rrd").scalars("/eval/epe").keys() or s.logged < 2
+
+
+# -- network viewer ----------------------------------------------------------------------------
+def _start_viewer(port: int) -> subprocess.Popen:
+    exe = rerun_executable()
+    if exe is None:
+        pytest.skip("rerun CLI not installed")
+    p = subprocess.Popen(
+        [exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env=dict(os.environ, RERUN_ANALYTICS="0"), start_new_session=True,
+    )
+    for _ in range(200):
+        if port_open("127.0.0.1", port):
+            return p
+        time.sleep(0.05)
+    _kill(p)
+    pytest.fail("rerun viewer did not start")
+
+
+def _kill(p: subprocess.Popen) -> None:
+    """SIGKILL the viewer's whole process group (a vanished viewer, not a polite exit)."""
+    try:
+        os.killpg(p.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    p.wait()
+
+
+def _wait(cond, timeout=10.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_viewer_absent_then_present_then_gone_then_back():
+    port = _free_port()
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    s = RerunStream(StreamConfig(sink="connect", url=url, probe_interval_s=0.1)).start()
+    step = 0
+
+    def feed(n: int) -> None:
+        nonlocal step
+        for _ in range(n):
+            s.submit(_frame(step))
+            step += 1
+            time.sleep(0.03)
+
+    feed(10)  # nobody listens: dropped, counted
+    assert s.dropped_offline >= 5 and s.connects == 0
+    viewer = _start_viewer(port)
+    try:
+        assert _wait(lambda: (feed(1), s.connects == 1)[1])
+        logged = s.logged
+        feed(5)
+        assert _wait(lambda: s.logged > logged)
+        _kill(viewer)  # the viewer vanishes mid-run
+        assert _wait(lambda: (feed(1), s.disconnects == 1)[1])
+        offline = s.dropped_offline
+        feed(5)
+        assert s.dropped_offline > offline
+        viewer = _start_viewer(port)  # and comes back: it gets the stream again
+        assert _wait(lambda: (feed(1), s.connects == 2)[1])
+        logged = s.logged
+        feed(3)
+        assert _wait(lambda: s.logged > logged)
+    finally:
+        s.close(timeout_s=2.0)
+        _kill(viewer)
+    assert s.errors == 0
