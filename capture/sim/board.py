@@ -128,8 +128,9 @@ def render_board(camera: SimCamera, kind: str, cols: int, rows: int, square_m: f
     outline = board_outline_world(kind, cols, rows, square_m, rvec, tvec)
     z = camera.to_camera(outline)[:, 2]
     if np.any(z <= 1e-3):
-        raise RigdError(f"render_board: board must be in front of camera {camera.name!r}, "
-                        f"got corner depths {np.round(z, 3).tolist()} m")
+        raise RigdError(f"render_board: expected the board in front of camera {camera.name!r} "
+                        f"(corner depths > 0), got depths {np.round(z, 3).tolist()} m; "
+                        "move the board (tvec) in front of the rig")
     # about one texel per supersampled pixel where the board is nearest
     f = float(max(camera.K[0, 0], camera.K[1, 1]))
     p = int(np.clip(np.ceil(BOARD_SUPERSAMPLE * f * square_m / z.min()), 8, 320))
@@ -184,7 +185,7 @@ def random_board_poses(n: int, seed: int, distance_m=(0.4, 1.2),
         tries += 1
         if tries > max_tries * max(n, 1):
             raise RigdError(
-                f"random_board_poses: could not fit a {cols}x{rows} {kind} of {square_m} m squares "
+                f"random_board_poses: expected poses with the board inside every camera, could not fit a {cols}x{rows} {kind} of {square_m} m squares "
                 f"in all {len(cams)} cameras at {distance_m} m; use a smaller board or farther range"
             )
         z = rng.uniform(lo, hi)

@@ -108,14 +108,28 @@ def _coverage_mask(G: np.ndarray, plane: TexturedPlane, box) -> np.ndarray:
     x0, y0, x1, y1 = box
     w, h = plane.size_m
     p = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], dtype=np.float64) @ G.T
-    if np.all(p[:, 2] > 1e-9):
-        # all corners in front: the image is a convex quad; rasterising it in C is far cheaper
-        # than the per-pixel affine test (sub-pixel vertices, 8 fractional bits)
-        uv = p[:, :2] / p[:, 2:3] - (x0, y0)
-        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        cv2.fillConvexPoly(mask, np.round(uv * 256).astype(np.int32), 1, cv2.LINE_8, 8)
-        return mask
     xs = np.arange(x0, x1, dtype=np.float32)[None, :]
+    if np.all(p[:, 2] > 1e-9):
+        # All corners in front: the image is a convex quad, so each row's inside part is one
+        # span [xl, xr], found by intersecting the row's centre line with the 4 edges (cheap,
+        # per row), then two compares per pixel. Exact for pixel centres, unlike cv2.fillPoly,
+        # which rounds span ends to whole pixels (≈ +0.5 px fattening).
+        uv = p[:, :2] / p[:, 2:3]
+        yrow = np.arange(y0, y1, dtype=np.float64)
+        xl = np.full(yrow.shape, np.inf)
+        xr = np.full(yrow.shape, -np.inf)
+        for i in range(4):
+            (ax, ay), (bx, by) = uv[i], uv[(i + 1) % 4]
+            if ay == by:
+                continue
+            lo, hi = min(ay, by), max(ay, by)
+            ok = (yrow >= lo) & (yrow <= hi)
+            x = ax + (yrow - ay) * (bx - ax) / (by - ay)
+            xl = np.where(ok, np.minimum(xl, x), xl)
+            xr = np.where(ok, np.maximum(xr, x), xr)
+        xl = xl.astype(np.float32)[:, None]
+        xr = xr.astype(np.float32)[:, None]
+        return ((xs >= xl) & (xs <= xr)).view(np.uint8)
     ys = np.arange(y0, y1, dtype=np.float32)[:, None]
     _, inside = _hit(np.linalg.inv(G), plane, xs, ys, np.float32)
     return inside.view(np.uint8)
@@ -190,9 +204,10 @@ def depth_pass(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: 
         x0, y0, x1, y1 = box
         xs = np.arange(x0, x1, dtype=np.float64)[None, :]
         ys = np.arange(y0, y1, dtype=np.float64)[:, None]
-        invd, inside = _hit(np.linalg.inv(G), plane, xs, ys, np.float64)
+        Ginv = np.linalg.inv(G)
+        invd = (Ginv[2, 0] * xs + Ginv[2, 2]) + Ginv[2, 1] * ys
         zb = invbuf[y0:y1, x0:x1]
-        win = inside & (invd > zb)
+        win = _coverage_mask(G, plane, box).view(bool) & (invd > zb)
         np.copyto(zb, invd, where=win)
         ids[y0:y1, x0:x1][win] = k
     return invbuf, ids

@@ -98,7 +98,7 @@ class SimRig:
         center = self.ideal_cameras["center"]
         invd, ids = center_depth(center, planes)
         occlusion = {
-            v: occlusion_mask(center, cam, planes, invd, ids)
+            v: occlusion_mask(center, cam, planes, invd, ids, backdrop=True)
             for v, cam in self.ideal_cameras.items() if v != "center"
         }
         extra["raw"] = False
