@@ -15,7 +15,8 @@ BOARD = ("checkerboard", 9, 6, 0.025)
 
 @pytest.fixture(scope="module")
 def raw_cameras():
-    return SimRig(SimConfig(seed=21, n_surfaces=0)).raw_cameras
+    # a smaller raw sensor than the default keeps the detector fast; same model otherwise
+    return SimRig(SimConfig(seed=21, n_surfaces=0, raw_width=640, raw_height=360)).raw_cameras
 
 
 def _world(obj: np.ndarray, rvec, tvec) -> np.ndarray:
@@ -79,8 +80,9 @@ def test_charuco_renders_detectably_with_true_corner_ids(raw_cameras):
     board = charuco_board(cols, rows, sq, marker)
     detector = cv2.aruco.CharucoDetector(board)
     obj = board_object_points("charuco", cols, rows, sq)
+    # near enough that the markers' bits span a few pixels on this small sensor
     poses = random_board_poses(2, seed=9, cameras=raw_cameras, kind="charuco", cols=cols,
-                               rows=rows, square_m=sq)
+                               rows=rows, square_m=sq, distance_m=(0.35, 0.7))
     for rvec, tvec in poses:
         for cam in raw_cameras.values():
             img = render_board(cam, "charuco", cols, rows, sq, rvec, tvec, marker_m=marker)

@@ -75,6 +75,12 @@ def test_raw_output_and_cameras():
         offset_mm = 1000 * np.linalg.norm(cam.center_m - ideal.center_m)
         assert 0.4 <= offset_mm <= 1.6
         assert np.any(cam.dist != 0) and abs(cam.dist[0]) <= 0.1
+    # the raw views are filled with scene texture everywhere (no uncovered border)
+    for v in mv.views:
+        grey = mv.images[v].astype(np.float64).mean(axis=-1)
+        h, w = grey.shape
+        std = grey[: h // 8 * 8, : w // 8 * 8].reshape(h // 8, 8, w // 8, 8).std(axis=(1, 3))
+        assert (std > 2.0).mean() > 0.97
     # the ideal rig's geometry
     b = cfg.baseline_m
     assert np.allclose(rig.ideal_cameras["right"].center_m, [b, 0, 0])
@@ -91,6 +97,26 @@ def test_camera_project_and_undistort_are_inverse():
     pinhole = (Xc @ cam.K.T)[:, :2] / Xc[:, 2:3]
     assert np.abs(uv - pinhole).max() > 0.5  # distortion is really there
     assert np.abs(cam.undistort_pixels(uv) - pinhole).max() < 1e-3
+
+
+def test_distortion_map_interpolation_is_exact_enough():
+    from capture.sim.render import _undistort_grid
+
+    cam = SimRig(small(seed=8, n_surfaces=0)).raw_cameras["right"]
+    us, vs = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
+    exact = cam.undistort_pixels(np.stack([us.ravel(), vs.ravel()], axis=1))
+    fast = _undistort_grid(cam).reshape(-1, 2)
+    assert np.abs(fast - exact).max() < 1e-2
+    assert np.abs(exact - np.stack([us.ravel(), vs.ravel()], axis=1)).max() > 1.0
+
+
+def test_rig_revalidates_config():
+    cfg = small()
+    cfg.width = 0
+    with pytest.raises(ConfigError, match="sim.width"):
+        SimRig(cfg)
+    with pytest.raises(ConfigError, match="SimConfig"):
+        SimRig({"width": 640})
 
 
 def _edge_plane(edge_u: float, cam: SimCamera) -> TexturedPlane:

@@ -217,6 +217,28 @@ _MAP_CACHE: dict[bytes, tuple] = {}
 _MAP_CACHE_MAX = 32
 
 
+def _undistort_grid(camera: SimCamera, step: int = 4) -> np.ndarray:
+    """(H, W, 2) float64 undistorted position of every pixel of ``camera``.
+
+    The map is smooth, so it is solved exactly (iterated to convergence) on a grid every
+    ``step`` px and interpolated bilinearly in between; the interpolation error is below
+    1e-2 px for the distortion levels simulated here (see the tests) at 1/step² of the cost.
+    """
+    W, H = camera.width, camera.height
+    gx = np.arange(0, W - 1 + step, step, dtype=np.float64)
+    gy = np.arange(0, H - 1 + step, step, dtype=np.float64)
+    GX, GY = np.meshgrid(gx, gy)
+    coarse = camera.undistort_pixels(np.stack([GX.ravel(), GY.ravel()], axis=1))
+    coarse = coarse.reshape(len(gy), len(gx), 2).astype(np.float32)
+    us, vs = np.meshgrid(np.arange(W, dtype=np.float32) / step,
+                         np.arange(H, dtype=np.float32) / step)
+    # remap of the coarse grid with coarse-grid coordinates = bilinear interpolation; subtract
+    # the identity first so float32 keeps sub-millipixel precision of the small remainder
+    ident = np.stack([GX, GY], axis=-1).astype(np.float32)
+    fine = cv2.remap(coarse - ident, us, vs, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return fine.astype(np.float64) + np.stack(np.meshgrid(np.arange(W), np.arange(H)), axis=-1)
+
+
 def _distortion_map(camera: SimCamera, max_grow: float = 1.6):
     """Cached (mapx, mapy (H, W) float32 canvas coords, canvas K, canvas (w, h)).
 
@@ -228,8 +250,7 @@ def _distortion_map(camera: SimCamera, max_grow: float = 1.6):
     if hit is not None:
         return hit
     W, H = camera.width, camera.height
-    us, vs = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    und = camera.undistort_pixels(np.stack([us.ravel(), vs.ravel()], axis=1)).reshape(H, W, 2)
+    und = _undistort_grid(camera, step=4)
     lo = np.floor(und.reshape(-1, 2).min(axis=0)) - 2
     hi = np.ceil(und.reshape(-1, 2).max(axis=0)) + 2
     lo = np.maximum(lo, [-(max_grow - 1) * W / 2, -(max_grow - 1) * H / 2])

@@ -17,7 +17,7 @@ import numpy as np
 
 from capture.multiview import Multiview
 from capture.sim.cameras import SimCamera, make_ideal_cameras, make_raw_cameras
-from capture.sim.config import OUTPUTS, VIEW_OFFSETS, SimConfig
+from capture.sim.config import OUTPUTS, VIEW_OFFSETS, SimConfig, validate
 from capture.sim.render import render_plane_texture, render_view
 from capture.sim.scene import SceneLayout, random_layout
 from capture.sim.truth import center_depth, disparity_from_invdepth, occlusion_mask
@@ -33,6 +33,9 @@ class SimRig:
 
     def __init__(self, cfg: SimConfig | None = None):
         self.cfg = cfg if cfg is not None else SimConfig()
+        if not isinstance(self.cfg, SimConfig):
+            raise ConfigError(f"SimRig: expected a SimConfig, got {type(self.cfg).__name__}")
+        validate(self.cfg)  # again: fields may have been changed since construction
         self.ideal_cameras: dict[str, SimCamera] = make_ideal_cameras(self.cfg)
         raw_rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 1]))
         self.raw_cameras: dict[str, SimCamera] = make_raw_cameras(self.cfg, raw_rng)
