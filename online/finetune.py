@@ -1,0 +1,448 @@
+"""The online fine-tuning loop: a background thread that trains on ring-buffer samples.
+
+One step = sample ``batch`` scenes with one aligned random crop each → ``Trainer.step`` (the
+paper's self-supervised multiscopic loss). Around it:
+
+- **checkpoints**: ``<dir>/latest.pt`` every ``checkpoint_every`` steps and at shutdown, written
+  atomically by :mod:`online.checkpoint` (temp file, fsync, rename), so a kill -9 leaves the
+  previous complete file; ``<dir>/last_good.pt`` is the last state the collapse guard accepted;
+- **non-finite steps**: the trainer skips a step whose loss or gradients are not finite and
+  reports ``skipped``; the loop counts them (``skipped_steps``);
+- **collapse guard**: online adaptation is known to collapse to flat disparity after a few
+  hundred steps, and a collapsed net can still look fine on the batches it was trained on. Every
+  ``guard_every`` steps the self-supervised loss of the current weights and of the last good
+  weights are compared on the *held-back* scenes (never trained on). Clearly worse
+  (> ``guard_margin`` relative) → roll back to the last good state (weights and optimizer) and
+  say so; otherwise the current state becomes the last good one;
+- **resume**: :func:`resume` restores weights, optimizer and step count from ``latest.pt`` (falling
+  back to ``last_good.pt`` if it is corrupt), else from ``--checkpoint``, else from the default
+  weights ``online/weights/<preset>.pt`` when shipped, else a fresh init — and says which;
+- **telemetry**: every ``show_every`` steps the newest scene is run through the net and sent to
+  the Rerun stream (images, disparity, log σ, and on the sim rig EPE / Bad-2 against ground
+  truth); every step its loss terms and the step rate.
+
+Torch threads are capped (``torch.set_num_threads``) so capture keeps real time on a small CPU.
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from capture.ringbuffer import Batch, RingBuffer
+from rig.errors import DataError
+
+log = logging.getLogger("rigd.finetune")
+
+DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+LATEST = "latest.pt"
+LAST_GOOD = "last_good.pt"
+
+
+@dataclass
+class LoopConfig:
+    """Loop policy. Units: px for crops, steps for periods."""
+
+    checkpoint_dir: str = "checkpoints"
+    batch: int = 2
+    crop: tuple[int, int] = (256, 512)  # (h, w)
+    checkpoint_every: int = 50
+    show_every: int = 5
+    guard_every: int = 25
+    guard_margin: float = 0.15
+    min_scenes: int = 2
+    max_steps: int | None = None  # steps this run (not counting resumed ones)
+    n_eval_scenes: int = 4  # fixed scenes scored at start and end (sim rig summary)
+    torch_threads: int = 1
+    seed: int = 0
+
+
+@dataclass
+class LoopStats:
+    steps_run: int = 0
+    skipped_steps: int = 0
+    rollbacks: int = 0
+    guard_checks: int = 0
+    checkpoints: int = 0
+    last_loss: dict[str, float] = field(default_factory=dict)
+    live_metrics: dict[str, float] = field(default_factory=dict)
+    # (step, EPE, Bad-2) of the newest scene each time it was shown (the last 200)
+    live_history: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
+    step_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=16))
+
+    @property
+    def steps_per_s(self) -> float:
+        t = list(self.step_times)
+        return 0.0 if len(t) < 2 else (len(t) - 1) / max(t[-1] - t[0], 1e-9)
+
+
+# -- numpy batch → trainer batch -----------------------------------------------------------
+def to_tensors(batch: Batch, device=None) -> dict:
+    """Ring-buffer Batch → ``{"images": {view: (B,3,h,w) float [0,1]}, "scales": {view: (B,)}}``."""
+    import torch
+
+    images = {
+        v: torch.from_numpy(np.ascontiguousarray(a)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+        for v, a in batch.images.items()
+    }
+    scales = {v: torch.from_numpy(s).to(device).float() for v, s in batch.scales.items()}
+    return {"images": images, "scales": scales}
+
+
+def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
+    """The same Batch cut to its central ``crop_hw`` window (held-back scoring at train size)."""
+    h, w = next(iter(batch.images.values())).shape[1:3]
+    ch, cw = min(crop_hw[0], h), min(crop_hw[1], w)
+    y, x = (h - ch) // 2, (w - cw) // 2
+    sl = (slice(None), slice(y, y + ch), slice(x, x + cw))
+    return Batch(
+        images={v: a[sl] for v, a in batch.images.items()},
+        scales=batch.scales,
+        gt_disparity=None if batch.gt_disparity is None else batch.gt_disparity[sl],
+        occlusion=None if batch.occlusion is None else {v: o[sl] for v, o in batch.occlusion.items()},
+        seqs=batch.seqs,
+        origins=batch.origins + np.array([y, x]),
+        grab_ns=batch.grab_ns,
+    )
+
+
+def reference_view(views) -> str:
+    return "right" if "right" in views else next(v for v in views if v != "center")
+
+
+def predict_reference(trainer, batch: Batch, device=None) -> tuple[np.ndarray, np.ndarray]:
+    """Center disparity (B, H, W) px in reference-baseline units and log σ (B, H, W)."""
+    import torch
+
+    t = to_tensors(batch, device)
+    with torch.no_grad():
+        out = trainer.predict(t["images"])
+    ref = reference_view(list(out))
+    disp, log_sigma = out[ref]
+    s = batch.scales[ref].reshape(-1, 1, 1)
+    return disp[:, 0].float().cpu().numpy() / s, log_sigma[:, 0].float().cpu().numpy()
+
+
+def score(pred: np.ndarray, batch: Batch) -> dict[str, float] | None:
+    """Per-scene mean EPE / Bad-t / D1 (online.metrics; Bad-t in %) of ``pred`` (B, H, W)
+    against the batch's ground truth, or None when the scenes have none."""
+    if batch.gt_disparity is None:
+        return None
+    from online.metrics import disparity_metrics, mean_metrics
+
+    occ = batch.occlusion.get(reference_view(batch.occlusion)) if batch.occlusion else None
+    rows = []
+    for b in range(pred.shape[0]):
+        gt = batch.gt_disparity[b]
+        valid = np.isfinite(gt) & (gt > 0)
+        if valid.any():
+            rows.append(disparity_metrics(pred[b], gt, valid, None if occ is None else occ[b]))
+    if not rows:
+        return None
+    return {k: float(v) for k, v in mean_metrics(rows).items()}
+
+
+# -- checkpoints -----------------------------------------------------------------------------
+def save_state(trainer, path: Path, meta: dict) -> None:
+    from online.checkpoint import save_checkpoint
+
+    save_checkpoint(path, trainer, extra=meta)
+
+
+def load_state(trainer, path: Path) -> dict:
+    """Load ``path`` into ``trainer`` (weights, optimizer, step count); returns its metadata.
+    Raises DataError for a corrupt file or another preset."""
+    from online.checkpoint import load_checkpoint
+
+    return load_checkpoint(path, trainer).get("extra", {})
+
+
+def resume(trainer, checkpoint_dir: Path, explicit: str | None, preset: str) -> str:
+    """Restore ``trainer`` and return one line saying where it started from.
+
+    Order: ``latest.pt`` in the checkpoint folder (a restart resumes), else ``last_good.pt``,
+    else ``explicit`` (``--checkpoint``), else the shipped default weights, else fresh init.
+    Stray temp files from a killed write are never read (and are removed)."""
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    for tmp in checkpoint_dir.glob(".*.tmp*"):
+        log.info("removing incomplete checkpoint %s (a write was interrupted)", tmp)
+        tmp.unlink(missing_ok=True)
+    for name in (LATEST, LAST_GOOD):
+        p = checkpoint_dir / name
+        if not p.is_file():
+            continue
+        try:
+            load_state(trainer, p)
+            return f"resumed from {p} at step {trainer.step_count}"
+        except DataError as e:
+            log.warning("checkpoint %s is unusable (%s); trying the next one", p, e)
+    if explicit:
+        load_state(trainer, Path(explicit))  # a bad --checkpoint is the user's error: raise
+        return f"started from --checkpoint {explicit} (step {trainer.step_count})"
+    default = DEFAULT_WEIGHTS_DIR / f"{preset}.pt"
+    if default.is_file():
+        load_state(trainer, default)
+        return f"started from the default weights {default}"
+    return (
+        f"no checkpoint in {checkpoint_dir}, no --checkpoint and no default weights {default}: "
+        "starting from a fresh initialisation"
+    )
+
+
+class FinetuneLoop:
+    """The background training thread. ``start()``; ``stop()`` finishes the current step and
+    writes the final checkpoint; ``summary()`` says how the disparity error moved.
+
+    trainer: an ``online.trainer.Trainer`` (already resumed).
+    make_reference: builds a second trainer holding the last good weights (collapse guard).
+    on_frame: callable receiving ``online.stream.StreamFrame`` objects (``RerunStream.submit``).
+    """
+
+    def __init__(
+        self,
+        cfg: LoopConfig,
+        buffer: RingBuffer,
+        trainer,
+        *,
+        make_reference: Callable[[], object] | None = None,
+        on_frame: Callable[[object], object] | None = None,
+        device=None,
+    ):
+        self.cfg = cfg
+        self.buffer = buffer
+        self.trainer = trainer
+        self.on_frame = on_frame
+        self.device = device
+        self.dir = Path(cfg.checkpoint_dir)
+        self.stats = LoopStats()
+        self._rng = np.random.default_rng(cfg.seed)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.failed: BaseException | None = None
+        self.done = threading.Event()  # max_steps reached (or the thread ended)
+        self._lock = threading.Lock()  # held while the trainer is used (step, save, predict)
+        self._reference = make_reference() if make_reference is not None else None
+        self._good_state = copy.deepcopy(trainer.state_dict())
+        self._good_step = trainer.step_count
+        if self._reference is not None:
+            self._reference.load_state_dict(self._good_state)
+        self.eval_set: Batch | None = None
+        self.start_metrics: dict[str, float] | None = None
+        self.end_metrics: dict[str, float] | None = None
+        self.start_step = trainer.step_count
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> FinetuneLoop:
+        self._thread = threading.Thread(target=self._run, name="finetune", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 8.0) -> bool:
+        """Ask the thread to stop after its current step, wait, then write ``latest.pt``.
+        Returns True when the thread stopped and the checkpoint was written."""
+        self._stop.set()
+        stopped = True
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            stopped = not self._thread.is_alive()
+            if not stopped:
+                log.warning("finetune: the step did not finish within %.1f s", timeout_s)
+                return False
+        if self.stats.steps_run > 0 or not (self.dir / LATEST).exists():
+            self.checkpoint("shutdown")
+        return stopped
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def checkpoint(self, why: str) -> Path:
+        path = self.dir / LATEST
+        with self._lock:
+            save_state(self.trainer, path, self._meta(why))
+        self.stats.checkpoints += 1
+        log.info("checkpoint %s written at step %d (%s)", path, self.trainer.step_count, why)
+        return path
+
+    def _meta(self, why: str) -> dict:
+        return {
+            "why": why,
+            "step": int(self.trainer.step_count),
+            "skipped_steps": int(self.stats.skipped_steps),
+            "rollbacks": int(self.stats.rollbacks),
+            "wall_time": time.time(),
+        }
+
+    # -- the thread ----------------------------------------------------------------------------
+    def _run(self) -> None:
+        import torch
+
+        torch.set_num_threads(self.cfg.torch_threads)
+        try:
+            while not self._stop.is_set() and not self.buffer.wait_for(self.cfg.min_scenes, 0.2):
+                pass
+            if self._stop.is_set():
+                return
+            self._snapshot_eval_set()
+            while not self._stop.is_set():
+                if self.cfg.max_steps is not None and self.stats.steps_run >= self.cfg.max_steps:
+                    break
+                self._one_step()
+        except BaseException as e:  # record it: the daemon reports it and exits non-zero
+            self.failed = e
+            log.exception("finetune: the training thread failed")
+        finally:
+            self.done.set()
+
+    def _one_step(self) -> None:
+        cfg = self.cfg
+        batch = self.buffer.sample(cfg.batch, tuple(cfg.crop), self._rng)
+        with self._lock:
+            losses = self.trainer.step(to_tensors(batch, self.device))
+        st = self.stats
+        st.steps_run += 1
+        st.step_times.append(time.monotonic())
+        finite = all(math.isfinite(v) for v in losses.values())
+        if losses.get("skipped", 0.0) >= 1.0 or not finite:
+            st.skipped_steps += 1
+            log.warning(
+                "step %d skipped: non-finite loss or gradients (%d skipped so far)",
+                self.trainer.step_count, st.skipped_steps,
+            )
+        st.last_loss = {k: float(v) for k, v in losses.items()}
+        step = self.trainer.step_count
+        self._emit_scalars(step, losses)
+        if st.steps_run % cfg.show_every == 0 or st.steps_run == 1:
+            self._show_newest(step)
+        if cfg.guard_every and st.steps_run % cfg.guard_every == 0:
+            self._guard()
+        if st.steps_run % cfg.checkpoint_every == 0:
+            self.checkpoint(f"every {cfg.checkpoint_every} steps")
+
+    # -- collapse guard --------------------------------------------------------------------------
+    def _guard(self) -> None:
+        hold = self.buffer.holdout()
+        if hold is None or self._reference is None:
+            return
+        t = to_tensors(center_crop(hold, tuple(self.cfg.crop)), self.device)
+        with self._lock:
+            cur = float(self.trainer.evaluate_loss(t))
+        ref = float(self._reference.evaluate_loss(t))
+        self.stats.guard_checks += 1
+        worse = not math.isfinite(cur) or (math.isfinite(ref) and cur > ref * (1 + self.cfg.guard_margin) + 1e-9)
+        if worse:
+            self.stats.rollbacks += 1
+            with self._lock:
+                self.trainer.load_state_dict(copy.deepcopy(self._good_state))
+            log.warning(
+                "collapse guard: held-back loss %.4f vs %.4f for the last good state (step %d), "
+                "more than %.0f%% worse: rolled back to step %d (rollback %d)",
+                cur, ref, self._good_step, 100 * self.cfg.guard_margin, self._good_step,
+                self.stats.rollbacks,
+            )
+            return
+        with self._lock:
+            self._good_state = copy.deepcopy(self.trainer.state_dict())
+            self._good_step = self.trainer.step_count
+            save_state(self.trainer, self.dir / LAST_GOOD, self._meta("collapse guard passed"))
+        self._reference.load_state_dict(self._good_state)
+        log.debug("collapse guard: held-back loss %.4f (last good %.4f): step %d is good",
+                  cur, ref, self._good_step)
+
+    # -- evaluation and telemetry ----------------------------------------------------------------
+    def _snapshot_eval_set(self) -> None:
+        """Fix the scenes the start/end summary is scored on (sim rig: they have ground truth):
+        the newest ``n_eval_scenes`` (waiting up to 10 s for the buffer to hold that many)."""
+        deadline = time.monotonic() + 10.0
+        while (not self.buffer.wait_for(self.cfg.n_eval_scenes, 0.2)
+               and time.monotonic() < deadline and not self._stop.is_set()):
+            pass
+        scenes = self.buffer.recent(self.cfg.n_eval_scenes)
+        if scenes is None or scenes.gt_disparity is None:
+            return
+        self.eval_set = scenes
+        self.start_metrics = self.evaluate(self.eval_set)
+        if self.start_metrics:
+            log.info("start: EPE %.3f px, Bad-2 %.2f %% on %d fixed scene(s)",
+                     self.start_metrics["epe"], self.start_metrics["bad2"], self.eval_set.size)
+
+    def evaluate(self, batch: Batch) -> dict[str, float] | None:
+        with self._lock:
+            pred, _ = predict_reference(self.trainer, batch, self.device)
+        return score(pred, batch)
+
+    def finish_summary(self) -> dict[str, object]:
+        """Score the fixed evaluation set again and return the start/end summary."""
+        if self.eval_set is not None and self.start_metrics is not None:
+            self.end_metrics = self.evaluate(self.eval_set)
+        return self.summary()
+
+    def summary(self) -> dict[str, object]:
+        st = self.stats
+        return {
+            "start_step": self.start_step,
+            "end_step": int(self.trainer.step_count),
+            "steps_run": st.steps_run,
+            "skipped_steps": st.skipped_steps,
+            "rollbacks": st.rollbacks,
+            "guard_checks": st.guard_checks,
+            "checkpoints": st.checkpoints,
+            "start": self.start_metrics,
+            "end": self.end_metrics,
+            "eval_scenes": 0 if self.eval_set is None else self.eval_set.size,
+            "last_loss": st.last_loss,
+            "live": [list(r) for r in st.live_history],
+        }
+
+    def _emit_scalars(self, step: int, losses: dict[str, float]) -> None:
+        if self.on_frame is None:
+            return
+        from online.stream import StreamFrame
+
+        scalars = {f"loss/{k}": v for k, v in losses.items() if k != "skipped" and math.isfinite(v)}
+        scalars["train/steps_per_s"] = self.stats.steps_per_s
+        scalars["drops/skipped_steps"] = float(self.stats.skipped_steps)
+        scalars["drops/rollbacks"] = float(self.stats.rollbacks)
+        self.on_frame(StreamFrame(step=step, scalars=scalars))
+
+    def _show_newest(self, step: int) -> None:
+        newest = self.buffer.newest()
+        if newest is None:
+            return
+        with self._lock:
+            pred, log_sigma = predict_reference(self.trainer, newest, self.device)
+        metrics = score(pred, newest)
+        if metrics:
+            self.stats.live_metrics = metrics
+            self.stats.live_history.append((step, metrics["epe"], metrics["bad2"]))
+        if self.on_frame is None:
+            return
+        from online.stream import StreamFrame
+
+        meta = self.buffer.newest_meta()
+        scalars = {}
+        if metrics:
+            scalars = {"eval/epe": metrics["epe"], "eval/bad2": metrics["bad2"]}
+        self.on_frame(
+            StreamFrame(
+                step=step,
+                capture_time_s=time.time(),
+                images={v: a[0] for v, a in newest.images.items()},
+                disparity=pred[0],
+                log_sigma=log_sigma[0],
+                focal_px=meta["focal_px"],
+                baseline_m=meta["baseline_m"],
+                scalars=scalars,
+                grab_ns=int(newest.grab_ns[0]) if newest.grab_ns is not None else None,
+            )
+        )
+

@@ -1,0 +1,108 @@
+"""`rigd finetune`: online fine-tuning on the live rig (sim by default) or on recorded scenes.
+
+    rigd finetune --live [--rig FILE] [--checkpoint C] [--steps N | --duration S]
+                  [--rerun save FILE.rrd | connect [URL] | serve] [--log-level L]
+    rigd finetune --data DIR ...
+
+Runs the daemon (:mod:`rig.daemon`) in the foreground — the systemd unit runs exactly this —
+and ends with a summary of how the disparity error moved (on the sim rig, which knows the
+ground truth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from dataclasses import replace
+
+from rig.errors import ConfigError
+
+log = logging.getLogger("rigd.finetune")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "finetune",
+        help="fine-tune the stereo network online on the live rig (sim rig when no --rig)",
+        description="Capture → rectify → ring buffer → background fine-tuning with the "
+        "self-supervised multiscopic loss, streaming to Rerun; checkpoints every N steps and "
+        "at shutdown; SIGTERM/SIGINT stop cleanly, a second signal exits at once.",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--live", action="store_true", help="train on the live rig")
+    src.add_argument("--data", metavar="DIR", help="train on scenes recorded by `rigd capture`")
+    p.add_argument("--rig", help="rig YAML file (default: the built-in simulated rig)")
+    p.add_argument("--checkpoint", help="starting weights when the checkpoint folder has none yet")
+    p.add_argument("--checkpoint-dir", help="where latest.pt / last_good.pt live "
+                   "(default: finetune.checkpoint_dir of the rig file)")
+    bound = p.add_mutually_exclusive_group()
+    bound.add_argument("--steps", type=int, help="stop after N training steps")
+    bound.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument(
+        "--rerun", nargs="+", metavar="SINK",
+        help="save FILE.rrd | connect [URL] | serve | none (default: the rig file's rerun section)",
+    )
+    p.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    p.add_argument("--summary-json", metavar="FILE", help="also write the final summary as JSON")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"),
+                   default=argparse.SUPPRESS, help="log verbosity")
+    p.set_defaults(func=run)
+
+
+def stream_config(rerun_args: list[str] | None, cfg):
+    """StreamConfig from ``--rerun`` words over the rig file's ``rerun`` section."""
+    from online.stream import StreamConfig
+
+    r = cfg.rerun
+    sc = StreamConfig(sink=r.sink, path=r.path, url=r.url, bind=r.bind, port=r.port,
+                      web_port=r.web_port)
+    if not rerun_args:
+        return sc
+    kind, rest = rerun_args[0], rerun_args[1:]
+    if kind == "save":
+        if len(rest) != 1:
+            raise ConfigError(f"--rerun save: expected one FILE.rrd, got {rest or 'nothing'}")
+        if not rest[0].endswith(".rrd"):
+            raise ConfigError(f"--rerun save: expected a file name ending in .rrd, got {rest[0]!r}")
+        return replace(sc, sink="save", path=rest[0])
+    if kind == "connect":
+        if len(rest) > 1:
+            raise ConfigError(f"--rerun connect: expected at most one URL, got {rest}")
+        url = rest[0] if rest else sc.url
+        if not url.startswith("rerun+http"):
+            raise ConfigError(f"--rerun connect: expected rerun+http://HOST:PORT/proxy, got {url!r}")
+        return replace(sc, sink="connect", url=url)
+    if kind in ("serve", "none"):
+        if rest:
+            raise ConfigError(f"--rerun {kind}: takes no argument, got {rest}; set rerun.bind/port "
+                              "in the rig file")
+        return replace(sc, sink=kind)
+    raise ConfigError(f"--rerun: expected save FILE.rrd, connect [URL], serve or none, got {kind!r}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rig.config import load_rig
+    from rig.daemon import Daemon, DaemonOptions, format_summary
+    from rig.signals import GracefulStop
+
+    if args.steps is not None and args.steps <= 0:
+        raise ConfigError(f"--steps: expected a positive number of steps, got {args.steps}")
+    if args.duration is not None and args.duration <= 0:
+        raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
+    cfg = load_rig(args.rig)
+    if args.rig is None and args.live:
+        log.info("no --rig given: using the built-in simulated rig")
+    opts = DaemonOptions(
+        checkpoint=args.checkpoint, checkpoint_dir=args.checkpoint_dir, steps=args.steps,
+        duration_s=args.duration, data_dir=args.data, stream=stream_config(args.rerun, cfg),
+        device=args.device,
+    )
+    daemon = Daemon(cfg, opts)
+    with GracefulStop() as stop:
+        status = daemon.run(stop.event)
+    print(format_summary(daemon.result), flush=True)
+    if args.summary_json:
+        with open(args.summary_json, "w", encoding="utf-8") as f:
+            json.dump(daemon.result, f, indent=2, default=float)
+    return status

@@ -1,0 +1,410 @@
+"""The online daemon: capture pipeline → ring buffer → fine-tuning thread → Rerun stream.
+
+:class:`Daemon` wires the stages and runs the main thread's supervision loop: status to the
+log, ``STATUS=`` and ``WATCHDOG=1`` to systemd, scalars (capture fps, sync skew, drops, buffer
+fill) to the viewer, and the stop conditions (``--steps``, ``--duration``, a signal, a failed
+training thread).
+
+Shutdown (first SIGTERM/SIGINT, or the bound reached) in this order: ``STOPPING=1``; stop
+capture; let the training thread finish its step; write the checkpoint; score the fixed
+evaluation scenes again when time allows (the start/end summary); flush and close the
+recording; exit 0 — all within ``stop_timeout_s`` (10 s, systemd's default TimeoutStopSec is
+90 s). A guard timer ends the process with status 1 if a stage hangs past the bound. A second
+signal exits at once (:class:`rig.signals.GracefulStop`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from capture.multiview import Multiview
+from capture.ringbuffer import RingBuffer
+from capture.source import RigSource, make_source
+from online.finetune import FinetuneLoop, LoopConfig, resume
+from online.stream import RerunStream, StreamConfig, StreamFrame
+from rig.config import RigConfig
+from rig.errors import ConfigError, DataError
+from rig.pipeline import Pipeline, resize_multiview
+from rig.sdnotify import Notifier
+
+log = logging.getLogger("rigd.daemon")
+
+
+@dataclass
+class DaemonOptions:
+    """What this run does (the command line's choices; the rig file holds the rest).
+
+    checkpoint: starting weights when the checkpoint folder has no ``latest.pt`` yet.
+    checkpoint_dir: overrides ``finetune.checkpoint_dir`` of the rig file.
+    steps / duration_s: stop after this many training steps / seconds (None = until signalled).
+    data_dir: fine-tune on recorded scenes instead of the live rig.
+    """
+
+    checkpoint: str | None = None
+    checkpoint_dir: str | None = None
+    steps: int | None = None
+    duration_s: float | None = None
+    data_dir: str | None = None
+    stream: StreamConfig = field(default_factory=StreamConfig)
+    status_every_s: float = 1.0
+    log_every_s: float = 10.0
+    stop_timeout_s: float = 10.0
+    device: str | None = None
+    show_every: int = 5
+    guard_every: int = 25
+    guard_margin: float = 0.15
+    holdout_every: int = 8
+    min_change: float = 0.5
+    seed: int = 0
+
+
+def trainer_config(cfg: RigConfig):
+    """The learner's TrainConfig from the rig file's ``finetune`` section."""
+    from online.multiscopic import LossConfig
+    from online.trainer import TrainConfig
+
+    f = cfg.finetune
+    w = f.loss_weights
+    return TrainConfig(
+        preset=f.preset, lr=f.lr, batch=f.batch, crop=tuple(f.crop),
+        loss=LossConfig(mode=f.loss_mode, w_photo=w.photo, w_unc=w.unc, w_mutual=w.mutual,
+                        w_smooth=w.smooth),
+    )
+
+
+def make_rectifier(cfg: RigConfig, source: RigSource):
+    """The rectify stage for a raw source: None for an ideal source; a calibration is required
+    otherwise (the network needs rectified views)."""
+    if source.rectified:
+        return None
+    if not cfg.calibration:
+        raise ConfigError(
+            f"rig {cfg.name!r} ({cfg.kind}) gives raw frames and has no calibration: run "
+            "`rigd calibrate` and set `calibration: FILE` in the rig file"
+        )
+    from calibration.calibfile import load_calibration
+    from calibration.rectify import Rectifier
+
+    return Rectifier(load_calibration(cfg.calibration))
+
+
+class SceneDirSource(RigSource):
+    """Recorded scenes (``rigd capture`` folders) replayed as a source, cycling forever, paced
+    at ``fps`` so that PNG decoding does not eat the trainer's CPU."""
+
+    kind = "recorded"
+
+    def __init__(self, root: str | Path, fps: float = 5.0):
+        from capture.recorder import find_scenes
+
+        self.paths = find_scenes(root)
+        if not self.paths:
+            raise DataError(f"--data {str(root)!r}: no recorded scenes found; record some with "
+                            "`rigd capture --out DIR`")
+        self.fps = fps
+        self._i = 0
+        self._next = 0.0
+        self.read_errors = 0
+
+    def open(self) -> None:
+        self._next = time.monotonic()
+
+    def capture(self) -> Multiview:
+        from capture.recorder import read_scene
+
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        self._next = max(self._next + 1.0 / self.fps, time.monotonic())
+        path = self.paths[self._i % len(self.paths)]
+        self._i += 1
+        mv = read_scene(path)
+        mv.seq = self._i - 1
+        mv.timestamps_ns = {v: time.monotonic_ns() for v in mv.images}  # replay time
+        return mv
+
+    def close(self) -> None:
+        pass
+
+    def stats(self) -> dict[str, float]:
+        return {"replayed": float(self._i), "scenes": float(len(self.paths))}
+
+    @property
+    def rectified(self) -> bool:
+        return True
+
+
+class PacedSource(RigSource):
+    """Wraps a source that returns at once (the sim) so it yields at most ``fps`` view sets
+    per second, like a real rig; otherwise rendering would spin a whole core."""
+
+    def __init__(self, inner: RigSource, fps: float):
+        self.inner = inner
+        self.fps = fps
+        self.kind = inner.kind
+        self._next = 0.0
+
+    def open(self) -> None:
+        self.inner.open()
+        self._next = time.monotonic()
+
+    def capture(self) -> Multiview:
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        self._next = max(self._next + 1.0 / self.fps, time.monotonic())
+        return self.inner.capture()
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def stats(self) -> dict[str, float]:
+        return self.inner.stats()
+
+    @property
+    def rectified(self) -> bool:
+        return self.inner.rectified
+
+
+class Daemon:
+    """One run of online fine-tuning. ``run(stop_event)`` blocks until done; returns the exit
+    status. Pass ``source`` to replace the rig's (tests: a faulty camera)."""
+
+    def __init__(self, cfg: RigConfig, opts: DaemonOptions, *, source: RigSource | None = None,
+                 notifier: Notifier | None = None):
+        self.cfg = cfg
+        self.opts = opts
+        self.notifier = notifier if notifier is not None else Notifier.from_env()
+        self.source = source
+        self.pipeline: Pipeline | None = None
+        self.buffer: RingBuffer | None = None
+        self.loop: FinetuneLoop | None = None
+        self.stream: RerunStream | None = None
+        self.started_from = ""
+        self.result: dict[str, object] = {}
+        self.stop_reason = ""
+
+    # -- construction --------------------------------------------------------------------------
+    def _build_source(self) -> RigSource:
+        if self.source is not None:
+            return self.source
+        if self.opts.data_dir:
+            return SceneDirSource(self.opts.data_dir)
+        src = make_source(self.cfg)
+        return PacedSource(src, self.cfg.sim.fps) if self.cfg.kind == "sim" else src
+
+    def _first_scene(self, source: RigSource, rectifier) -> Multiview:
+        """One scene, synchronously, to size the buffer (views, resolution, ground truth)."""
+        deadline = time.monotonic() + 30.0
+        while True:
+            try:
+                mv = source.capture()
+                break
+            except Exception as e:
+                if time.monotonic() > deadline:
+                    raise
+                log.warning("first capture failed (%s); retrying", e)
+                time.sleep(0.5)
+                source.close()
+                source.open()
+        if not mv.rectified and rectifier is not None:
+            mv = rectifier(mv)
+        return mv
+
+    def _working_size(self, mv: Multiview) -> tuple[int, int]:
+        if self.opts.data_dir:
+            return mv.size  # recorded scenes keep their size
+        return self.cfg.rectify.height, self.cfg.rectify.width
+
+    def _setup(self) -> None:
+        import torch
+
+        from online.trainer import Trainer
+
+        fc = self.cfg.finetune
+        torch.set_num_threads(fc.torch_threads)
+        source = self._build_source()
+        source.open()
+        rectifier = None if self.opts.data_dir else make_rectifier(self.cfg, source)
+        first = self._first_scene(source, rectifier)
+        h, w = self._working_size(first)
+        first = resize_multiview(first, h, w)
+        self.buffer = RingBuffer(
+            self.cfg.buffer_capacity, first.views, h, w,
+            with_gt=first.gt_disparity is not None, min_change=self.opts.min_change,
+            holdout_every=self.opts.holdout_every,
+        )
+        log.info(self.buffer.describe())
+        self.buffer.push(first)
+
+        tcfg = trainer_config(self.cfg)
+        trainer = Trainer(tcfg, device=self.opts.device)
+        ckdir = Path(self.opts.checkpoint_dir or fc.checkpoint_dir)
+        self.started_from = resume(trainer, ckdir, self.opts.checkpoint, fc.preset)
+        log.info(self.started_from)
+
+        scfg = self.opts.stream
+        scfg.views = tuple(first.views)
+        scfg.max_disp = float(trainer.net.preset.max_disp)
+        self.stream = RerunStream(scfg).start()
+        crop = (min(fc.crop[0], h), min(fc.crop[1], w))
+        lcfg = LoopConfig(
+            checkpoint_dir=str(ckdir), batch=fc.batch, crop=crop,
+            checkpoint_every=fc.checkpoint_every, show_every=self.opts.show_every,
+            guard_every=self.opts.guard_every, guard_margin=self.opts.guard_margin,
+            max_steps=self.opts.steps, torch_threads=fc.torch_threads, seed=self.opts.seed,
+        )
+        device = trainer.device
+
+        def reference():
+            return Trainer(tcfg, device=device)
+
+        self.loop = FinetuneLoop(lcfg, self.buffer, trainer, make_reference=reference,
+                                 on_frame=self.stream.submit, device=device)
+        self.pipeline = Pipeline(source, rectifier=rectifier, buffer=self.buffer, size=(h, w))
+
+    # -- running -------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> int:
+        t0 = time.monotonic()
+        self.notifier.status("starting")
+        self._setup()
+        self.pipeline.start(open_source=False)
+        self.loop.start()
+        self.notifier.ready(self._status_line())
+        log.info("ready: fine-tuning on %s (%s)", self.cfg.name,
+                 "recorded scenes" if self.opts.data_dir else self.cfg.kind)
+        wd = self.notifier.watchdog_interval_s
+        tick = min(self.opts.status_every_s, wd) if wd else self.opts.status_every_s
+        next_status = next_log = next_wd = time.monotonic()
+        while True:
+            if stop.wait(max(0.0, min(next_status, next_wd) - time.monotonic()) if wd else tick):
+                self.stop_reason = "signal"
+                break
+            now = time.monotonic()
+            if self.loop.failed is not None:
+                self.stop_reason = "training failed"
+                break
+            if self.loop.done.is_set():
+                self.stop_reason = f"{self.opts.steps} steps done"
+                break
+            if self.opts.duration_s is not None and now - t0 >= self.opts.duration_s:
+                self.stop_reason = f"{self.opts.duration_s:g} s elapsed"
+                break
+            if wd and now >= next_wd:
+                # Ping only while the trainer thread lives: a hung daemon must be restarted.
+                if self.loop.alive:
+                    self.notifier.watchdog()
+                next_wd = now + wd
+            if now >= next_status:
+                self._report_status()
+                next_status = now + self.opts.status_every_s
+                if now >= next_log:
+                    log.info(self._status_line())
+                    next_log = now + self.opts.log_every_s
+        return self.shutdown()
+
+    def shutdown(self) -> int:
+        """Stop everything in order within ``stop_timeout_s``; returns the exit status."""
+        t0 = time.monotonic()
+        bound = self.opts.stop_timeout_s
+        guard = threading.Timer(bound - 0.5, _hard_exit, args=(bound,))
+        guard.daemon = True
+        guard.start()
+        log.info("stopping (%s)", self.stop_reason)
+        self.notifier.stopping(f"stopping: {self.stop_reason}")
+        try:
+            self.pipeline.stop(timeout_s=min(2.0, bound / 4))
+            ok = self.loop.stop(timeout_s=max(1.0, bound - 3.0 - (time.monotonic() - t0)))
+            left = bound - (time.monotonic() - t0)
+            if self.loop.failed is None and ok and left > 4.0:
+                self.result = self.loop.finish_summary()
+            else:
+                self.result = self.loop.summary()
+            self.stream.close(timeout_s=max(0.5, min(2.0, bound - 1.0 - (time.monotonic() - t0))))
+        finally:
+            guard.cancel()
+            self.notifier.close()
+        self.result.update(self._counters())
+        self.result["stop_reason"] = self.stop_reason
+        self.result["started_from"] = self.started_from
+        log.info("stopped in %.2f s", time.monotonic() - t0)
+        return 1 if self.loop.failed is not None or not ok else 0
+
+    # -- reporting -----------------------------------------------------------------------------
+    def _counters(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        out.update(self.pipeline.stats())
+        out.update(self.buffer.stats())
+        out.update(self.stream.stats())
+        return out
+
+    def _status_line(self) -> str:
+        st = self.loop.stats
+        loss = st.last_loss.get("total")
+        p = self.pipeline.stats()
+        parts = [
+            f"step {self.loop.trainer.step_count}",
+            f"loss {loss:.4f}" if loss is not None else "loss -",
+            f"{st.steps_per_s:.2f} steps/s",
+            f"capture {p['capture_rate']:.1f} fps",
+            f"buffer {len(self.buffer)}/{self.buffer.capacity}",
+            f"skipped {st.skipped_steps}",
+            f"rollbacks {st.rollbacks}",
+            f"capture errors {int(p['capture_errors'])}",
+            f"stream drops {self.stream.dropped}",
+        ]
+        if st.live_metrics:
+            parts.append(f"EPE {st.live_metrics['epe']:.2f} px")
+        return ", ".join(parts)
+
+    def _report_status(self) -> None:
+        self.notifier.status(self._status_line())
+        p = self.pipeline.stats()
+        b = self.buffer.stats()
+        scalars = {
+            "capture/fps": p["capture_rate"],
+            "capture/skew_ms": p["skew_ms"],
+            "capture/errors": p["capture_errors"],
+            "drops/capture": p["dropped_before_rectify"] + p["dropped_before_buffer"],
+            "drops/stream": float(self.stream.dropped),
+            "drops/similar_scenes": b["buffer_skipped_similar"],
+            "buffer/fill": b["buffer_fill"],
+        }
+        self.stream.submit(StreamFrame(step=self.loop.trainer.step_count, scalars=scalars))
+
+
+def _hard_exit(bound: float) -> None:
+    log.error("shutdown did not finish within %.1f s: exiting now", bound)
+    logging.shutdown()
+    os._exit(1)
+
+
+def format_summary(result: dict) -> str:
+    """The closing lines: steps, checkpoints, and how the disparity error moved (sim rig)."""
+    lines = [
+        f"fine-tuned {result.get('steps_run', 0)} step(s): step {result.get('start_step')} → "
+        f"{result.get('end_step')} ({result.get('skipped_steps', 0)} skipped, "
+        f"{result.get('rollbacks', 0)} rollback(s)); stopped: {result.get('stop_reason')}",
+        f"  {result.get('started_from', '')}",
+        f"  capture errors {int(result.get('capture_errors', 0))}, source reopens "
+        f"{int(result.get('source_reopens', 0))}, stream frames dropped "
+        f"{int(result.get('stream_dropped_queue', 0) + result.get('stream_dropped_offline', 0))}"
+        f" of {int(result.get('stream_submitted', 0))}",
+    ]
+    s, e = result.get("start"), result.get("end")
+    if s and e:
+        lines.append(
+            f"  disparity error on {result.get('eval_scenes')} fixed sim scene(s): "
+            f"EPE {s['epe']:.3f} → {e['epe']:.3f} px, Bad-2 {s['bad2']:.2f} → {e['bad2']:.2f} %"
+        )
+    elif s:
+        lines.append(f"  disparity error at start: EPE {s['epe']:.3f} px, Bad-2 {s['bad2']:.2f} % "
+                     "(not re-scored: the stop left no time)")
+    else:
+        lines.append("  no ground truth on this rig: disparity error not measured")
+    return "\n".join(lines)

@@ -1,0 +1,343 @@
+"""The capture pipeline: source → rectify (+ resize to the working size) → ring buffer (→ recorder).
+
+Each stage is one thread; stages hand over through :class:`Mailbox`, a small bounded queue whose
+``put`` never blocks: when the consumer is behind, the *oldest* item is dropped and counted. So a
+slow rectifier, a busy trainer or a slow disk never stalls the source's own camera reader
+threads, and the buffer always receives the freshest scenes.
+
+Faults: an exception from ``source.capture()`` (camera unplugged, rail error) is counted and
+logged, the source is re-opened after a back-off (0.25 s doubling to 2 s), and the pipeline
+carries on; a source that stalls simply yields nothing for a while. The fine-tuning loop keeps
+training on what the buffer holds either way.
+
+Per-stage counters: ``in``, ``out``, ``dropped``, ``errors`` and the output rate (items/s over
+the last 32 items), from :meth:`Pipeline.stats`.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from capture.multiview import Multiview
+from capture.ringbuffer import RingBuffer
+from capture.source import RigSource
+
+log = logging.getLogger("rigd.pipeline")
+
+_CLOSED = object()
+
+
+class Mailbox:
+    """Bounded FIFO hand-off between two threads; ``put`` never blocks (drops the oldest)."""
+
+    def __init__(self, capacity: int = 2):
+        self._items: collections.deque = collections.deque()
+        self.capacity = capacity
+        self._cv = threading.Condition()
+        self.dropped = 0
+
+    def put(self, item) -> bool:
+        """Add ``item``; False when the oldest queued item was dropped to make room."""
+        with self._cv:
+            dropped = len(self._items) >= self.capacity
+            if dropped:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self._cv.notify()
+            return not dropped
+
+    def get(self, timeout: float) -> object | None:
+        """The oldest item, or None after ``timeout`` s without one."""
+        with self._cv:
+            if not self._items:
+                self._cv.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+@dataclass
+class StageStats:
+    """Counters of one stage (thread-safe enough: one writer, readers tolerate a stale value)."""
+
+    name: str
+    n_in: int = 0
+    n_out: int = 0
+    errors: int = 0
+    last_error: str = ""
+    _times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=32))
+
+    def mark_out(self) -> None:
+        self.n_out += 1
+        self._times.append(time.monotonic())
+
+    @property
+    def rate(self) -> float:
+        """Items out per second over the last 32 (0 until two have passed, or when idle > 2 s)."""
+        t = list(self._times)
+        if len(t) < 2 or time.monotonic() - t[-1] > 2.0 + (t[-1] - t[0]) / (len(t) - 1):
+            return 0.0
+        return (len(t) - 1) / max(t[-1] - t[0], 1e-9)
+
+
+def resize_multiview(mv: Multiview, height: int, width: int) -> Multiview:
+    """Resize a rectified view set to (height, width): images (area filter), disparity scaled
+    by the width ratio, focal length by the same ratio. Used when the rectifier's output size
+    differs from the buffer's working size. Returns ``mv`` itself when sizes already match."""
+    h, w = mv.size
+    if (h, w) == (height, width):
+        return mv
+    sx = width / w
+    interp = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
+    images = {v: cv2.resize(im, (width, height), interpolation=interp) for v, im in mv.images.items()}
+    gt = None
+    if mv.gt_disparity is not None:
+        gt = cv2.resize(mv.gt_disparity, (width, height), interpolation=cv2.INTER_NEAREST) * sx
+    occ = {
+        v: cv2.resize(o.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+        for v, o in mv.occlusion.items()
+    }
+    return Multiview(
+        images=images, timestamps_ns=mv.timestamps_ns, positions_m=mv.positions_m,
+        rig_kind=mv.rig_kind, rectified=True,
+        focal_px=mv.focal_px * sx if mv.focal_px else mv.focal_px,
+        calibration_id=mv.calibration_id, camera_ids=mv.camera_ids,
+        camera_settings=mv.camera_settings, gt_disparity=gt, occlusion=occ, seq=mv.seq,
+        wall_time=mv.wall_time, extra=mv.extra,
+    )
+
+
+class Pipeline:
+    """source → rectify → buffer (→ record), one thread per stage.
+
+    rectifier: callable raw Multiview → rectified Multiview, or None when the source is ideal.
+    buffer: the ring buffer that receives every rectified scene (or None, e.g. record-only).
+    record: optional callable run on its own thread for every rectified scene (the recorder).
+    on_scene: optional cheap callback run on the buffer thread after each push (latest scene).
+    size: (height, width) working size; scenes of another size are resized.
+    """
+
+    def __init__(
+        self,
+        source: RigSource,
+        *,
+        rectifier: Callable[[Multiview], Multiview] | None = None,
+        buffer: RingBuffer | None = None,
+        record: Callable[[Multiview], object] | None = None,
+        on_scene: Callable[[Multiview, bool], None] | None = None,
+        size: tuple[int, int] | None = None,
+        record_queue: int = 8,
+        max_scenes: int | None = None,
+    ):
+        self.source = source
+        self.rectifier = rectifier
+        self.buffer = buffer
+        self.record = record
+        self.on_scene = on_scene
+        self.size = size or ((buffer.height, buffer.width) if buffer is not None else None)
+        self.max_scenes = max_scenes
+        self._raw = Mailbox(2)
+        self._rect = Mailbox(2)
+        self._rec_box = Mailbox(record_queue)
+        self.stages = {n: StageStats(n) for n in ("capture", "rectify", "buffer", "record")}
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.last_skew_ns = 0
+        self.last_grab_ns: int | None = None
+        self.reopens = 0
+        self.finished = threading.Event()  # set when max_scenes were captured (or source ended)
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def start(self, open_source: bool = True) -> Pipeline:
+        """Start the stage threads (opening the source unless the caller already did)."""
+        if open_source:
+            self.source.open()
+        targets = [("capture", self._capture_loop), ("rectify", self._rectify_loop),
+                   ("buffer", self._buffer_loop)]
+        if self.record is not None:
+            targets.append(("record", self._record_loop))
+        for name, fn in targets:
+            t = threading.Thread(target=self._guard(name, fn), name=f"pipeline-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self, timeout_s: float = 3.0) -> list[str]:
+        """Stop capture first, then let the downstream stages drain what they hold (within
+        ``timeout_s``). Returns the names of threads that did not stop in time."""
+        self._stop.set()
+        deadline = time.monotonic() + timeout_s
+        try:
+            self.source.close()  # also unblocks a capture() waiting on a device
+        except Exception as e:
+            log.warning("pipeline: closing the source failed: %s", e)
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        stuck = [t.name for t in self._threads if t.is_alive()]
+        for name in stuck:
+            log.warning("pipeline: thread %s did not stop within %.1f s", name, timeout_s)
+        self._threads = [t for t in self._threads if t.is_alive()]
+        return stuck
+
+    @property
+    def running(self) -> bool:
+        return not self._stop.is_set()
+
+    def threads_alive(self) -> int:
+        return sum(t.is_alive() for t in self._threads)
+
+    def _guard(self, name: str, fn: Callable[[], None]) -> Callable[[], None]:
+        def run() -> None:
+            try:
+                fn()
+            except Exception:  # a programming error: keep the traceback, stop this stage
+                log.exception("pipeline: stage %s crashed", name)
+                self.stages[name].errors += 1
+        return run
+
+    # -- stages --------------------------------------------------------------------------------
+    def _capture_loop(self) -> None:
+        st = self.stages["capture"]
+        backoff = 0.25
+        while not self._stop.is_set():
+            try:
+                mv = self.source.capture()
+            except StopIteration:
+                log.info("pipeline: source has no more scenes")
+                self.finished.set()
+                return
+            except Exception as e:
+                if self._stop.is_set():
+                    return
+                st.errors += 1
+                st.last_error = f"{type(e).__name__}: {e}"
+                log.warning("pipeline: capture failed (%s); reopening in %.2f s", st.last_error, backoff)
+                if self._stop.wait(backoff):
+                    return
+                backoff = min(2.0, backoff * 2)
+                self._reopen()
+                continue
+            backoff = 0.25
+            st.n_in += 1
+            self.last_skew_ns = mv.skew_ns
+            self._raw.put(mv)
+            st.mark_out()
+            if self.max_scenes is not None and st.n_out >= self.max_scenes:
+                self.finished.set()
+                return
+
+    def _reopen(self) -> None:
+        try:
+            self.source.close()
+            self.source.open()
+            self.reopens += 1
+            log.info("pipeline: source reopened (%d)", self.reopens)
+        except Exception as e:
+            self.stages["capture"].errors += 1
+            log.warning("pipeline: reopening the source failed: %s", e)
+
+    def _drain_get(self, box: Mailbox, upstream_done: Callable[[], bool]):
+        """Next item, or _CLOSED once stopping and upstream has nothing more to hand over."""
+        while True:
+            item = box.get(0.1)
+            if item is not None:
+                return item
+            if self._stop.is_set() and upstream_done():
+                return _CLOSED
+
+    def _rectify_loop(self) -> None:
+        st = self.stages["rectify"]
+        capture = self._threads[0]
+        while True:
+            mv = self._drain_get(self._raw, lambda: not capture.is_alive())
+            if mv is _CLOSED:
+                return
+            st.n_in += 1
+            try:
+                if not mv.rectified and self.rectifier is not None:
+                    mv = self.rectifier(mv)
+                if not mv.rectified:
+                    raise ValueError("scene is not rectified and no rectifier is set")
+                if self.size is not None:
+                    mv = resize_multiview(mv, *self.size)
+            except Exception as e:
+                st.errors += 1
+                st.last_error = f"{type(e).__name__}: {e}"
+                log.warning("pipeline: rectify of scene %d failed: %s", mv.seq, st.last_error)
+                continue
+            self._rect.put(mv)
+            st.mark_out()
+
+    def _buffer_loop(self) -> None:
+        st = self.stages["buffer"]
+        rectify = self._threads[1]
+        while True:
+            mv = self._drain_get(self._rect, lambda: not rectify.is_alive())
+            if mv is _CLOSED:
+                return
+            st.n_in += 1
+            accepted = True
+            if self.buffer is not None:
+                try:
+                    accepted = self.buffer.push(mv)
+                except Exception as e:
+                    st.errors += 1
+                    st.last_error = f"{type(e).__name__}: {e}"
+                    log.warning("pipeline: buffer rejected scene %d: %s", mv.seq, e)
+                    continue
+            self.last_grab_ns = max(mv.timestamps_ns.values()) if mv.timestamps_ns else None
+            if self.record is not None:
+                self._rec_box.put(mv)
+            if self.on_scene is not None:
+                self.on_scene(mv, accepted)
+            st.mark_out()
+
+    def _record_loop(self) -> None:
+        st = self.stages["record"]
+        buffer_thread = self._threads[2]
+        while True:
+            mv = self._drain_get(self._rec_box, lambda: not buffer_thread.is_alive())
+            if mv is _CLOSED:
+                return
+            st.n_in += 1
+            try:
+                self.record(mv)
+            except Exception as e:
+                st.errors += 1
+                st.last_error = f"{type(e).__name__}: {e}"
+                log.warning("pipeline: recording scene %d failed: %s", mv.seq, e)
+                continue
+            st.mark_out()
+
+    # -- reporting -----------------------------------------------------------------------------
+    def stats(self) -> dict[str, float]:
+        """Flat counters: ``<stage>_in/out/errors/rate``, drops per hand-off, skew, source's own."""
+        out: dict[str, float] = {}
+        for name, st in self.stages.items():
+            if name == "record" and self.record is None:
+                continue
+            out[f"{name}_in"] = float(st.n_in)
+            out[f"{name}_out"] = float(st.n_out)
+            out[f"{name}_errors"] = float(st.errors)
+            out[f"{name}_rate"] = st.rate
+        out["dropped_before_rectify"] = float(self._raw.dropped)
+        out["dropped_before_buffer"] = float(self._rect.dropped)
+        if self.record is not None:
+            out["dropped_before_record"] = float(self._rec_box.dropped)
+        out["skew_ms"] = self.last_skew_ns / 1e6
+        out["source_reopens"] = float(self.reopens)
+        try:
+            out.update({f"source_{k}": float(v) for k, v in self.source.stats().items()})
+        except Exception as e:  # a driver's stats must not break reporting
+            log.debug("pipeline: source stats failed: %s", e)
+        return out
