@@ -204,3 +204,19 @@ def test_bad_config_raises_one_line_config_error(kw, field):
 def test_bad_render_output_raises():
     with pytest.raises(ConfigError, match="output"):
         SimRig(small(n_surfaces=0)).render(output="sideways")
+
+
+@pytest.mark.parametrize("kw", [
+    dict(width=17, height=16, focal_px=14.0),
+    dict(min_depth_m=7.0, max_depth_m=8.0, **SMALL),
+    dict(min_depth_m=0.05, max_depth_m=100.0, **SMALL),
+    dict(n_surfaces=16, drift_m_per_s=5.0, **SMALL),
+])
+def test_depth_range_holds_for_odd_configs_and_all_times(kw):
+    cfg = SimConfig(seed=1, **kw)
+    rig = SimRig(cfg)
+    fb = cfg.focal_px * cfg.baseline_m
+    for t in (0.0, 2.9, 6.3):
+        d = rig.render(t=t).gt_disparity
+        assert (d > 0).all(), "every pixel sees a surface"
+        assert d.min() >= fb / cfg.max_depth_m - 1e-4 and d.max() <= fb / cfg.min_depth_m + 1e-4

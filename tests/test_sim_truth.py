@@ -130,3 +130,31 @@ def test_occlusion_masks_are_real_and_near_depth_edges(cross_mv, view):
     assert err[core].mean() > 3.0 * err[visible].mean()
     # points projecting outside the side image are occluded too
     assert occ[~inside].all()
+
+
+def test_depth_pass_matches_independent_ray_casting():
+    """Exactness of f·b/Z: intersect center rays with every plane by hand (n·X = n·o, inside
+    the rectangle, nearest wins) and compare with the rig's ground truth."""
+    rig = SimRig(SimConfig(seed=17, **SMALL))
+    t = 0.7
+    mv = rig.render(t=t)
+    planes = rig.layout.planes_at(t)
+    cam = rig.ideal_cameras["center"]
+    rng = np.random.default_rng(0)
+    H, W = mv.gt_disparity.shape
+    u = rng.integers(0, W, 400).astype(np.float64)
+    v = rng.integers(0, H, 400).astype(np.float64)
+    rays = np.stack([u, v, np.ones_like(u)], axis=1) @ np.linalg.inv(cam.K).T  # z = 1
+    best = np.full(len(u), np.inf)
+    for p in planes:
+        n, o = p.R[:, 2], p.origin
+        z = (n @ o) / (rays @ n)  # depth along each ray where it meets the plane
+        X = rays * z[:, None]
+        local = (X - o) @ p.R
+        w, h = p.size_m
+        inside = (z > 0) & (local[:, 0] >= 0) & (local[:, 0] <= w) & (local[:, 1] >= 0) & (local[:, 1] <= h)
+        best = np.where(inside & (z < best), z, best)
+    expected = SMALL["focal_px"] * rig.cfg.baseline_m / best
+    got = mv.gt_disparity[v.astype(int), u.astype(int)]
+    assert np.isfinite(best).all()
+    assert np.abs(got - expected).max() < 1e-3

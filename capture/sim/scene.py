@@ -86,10 +86,13 @@ def _texture_for(rng: np.random.Generator, size_m, nearest_z: float, focal_px: f
 
 def _background(cfg: SimConfig, rng: np.random.Generator) -> Surface:
     # Covers ±45° horizontally and ±33° vertically: wider than the ideal view and than the raw
-    # cameras' (wider, distorted, slightly rotated) views.
-    z = rng.uniform(0.8, 0.88) * cfg.max_depth_m
+    # cameras' (wider, distorted, slightly rotated) views. It sits in the far part of the depth
+    # range, tilted little enough that its far edge stays within max_depth_m.
+    lo, hi = cfg.min_depth_m, cfg.max_depth_m
+    z = lo + rng.uniform(0.78, 0.86) * (hi - lo)
+    tilt = min(0.08, 0.5 * np.arctan((hi - z) / z))
     w, h = 2.0 * z * np.tan(np.deg2rad(45)), 2.0 * z * np.tan(np.deg2rad(33))
-    R = _rotation(rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), 0.0)
+    R = _rotation(rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), 0.0)
     centre = np.array([0.0, 0.0, z])
     s = Surface(np.zeros((1, 1, 3), np.uint8), R, centre, (w, h), np.zeros(3))
     nearest = float(s.corners0()[:, 2].min())
@@ -103,13 +106,13 @@ def random_layout(cfg: SimConfig, rng: np.random.Generator) -> SceneLayout:
     background = _background(cfg, rng)
     z_back = float(background.corners0()[:, 2].min())
     d_near = f * b / cfg.min_depth_m
-    d_far = f * b / (0.75 * z_back)
+    d_far = f * b / (cfg.min_depth_m + 0.8 * (z_back - cfg.min_depth_m))
     K_inv = np.linalg.inv(np.array([[f, 0, (cfg.width - 1) / 2], [0, f, (cfg.height - 1) / 2],
                                     [0, 0, 1.0]]))
     surfaces = [background]
     pixel_centres: list[tuple[float, float, float]] = []  # (u, v, width_px) of placed surfaces
     for _ in range(cfg.n_surfaces):
-        disp = rng.uniform(d_far, 0.92 * d_near)
+        disp = rng.uniform(d_far, d_near)
         z = f * b / disp
         width_px = rng.uniform(0.18, 0.45) * cfg.width
         height_px = float(np.clip(width_px * rng.uniform(0.5, 1.5), 0.12 * cfg.height,
@@ -136,13 +139,17 @@ def random_layout(cfg: SimConfig, rng: np.random.Generator) -> SceneLayout:
         direction /= np.linalg.norm(direction)
         period = rng.uniform(6.0, 16.0)
         amplitude = direction * cfg.drift_m_per_s * period / (2 * np.pi)
+        # depth oscillation may use at most a quarter of the room in front of the background
+        room = z_back - cfg.min_depth_m
+        if abs(amplitude[2]) > 0.25 * room:
+            amplitude[2] = np.sign(amplitude[2]) * 0.25 * room
         s = Surface(np.zeros((1, 1, 3), np.uint8), R, centre, size, amplitude, period,
                     rng.uniform(0, 2 * np.pi))
         # Keep every corner inside the depth range over the whole oscillation: scaling the
         # surface about the camera centre keeps its image and moves it in depth.
         zs = s.corners0()[:, 2]
-        near_lim = 1.02 * cfg.min_depth_m + abs(amplitude[2])
-        far_lim = 0.95 * z_back - abs(amplitude[2])
+        near_lim = cfg.min_depth_m + 0.02 * room + abs(amplitude[2])
+        far_lim = z_back - 0.05 * room - abs(amplitude[2])
         if zs.min() < near_lim:
             k = near_lim / zs.min()
             s.centre = s.centre * k
@@ -151,7 +158,9 @@ def random_layout(cfg: SimConfig, rng: np.random.Generator) -> SceneLayout:
         if zs.max() > far_lim:
             # too deep a slant for the room left: make it fronto-parallel at its centre depth
             s.R = _rotation(0.0, 0.0, 0.0)
-            s.centre[2] = min(s.centre[2], far_lim)
+            s.centre *= float(np.clip(s.centre[2], near_lim, far_lim)) / s.centre[2]
+            k = s.centre[2] / z  # keep the image size while moving in depth
+            s.size_m = (size[0] * k, size[1] * k)
             zs = s.corners0()[:, 2]
         s.texture = _texture_for(rng, s.size_m, float(zs.min() - abs(amplitude[2])), f)
         surfaces.append(s)
