@@ -1,5 +1,21 @@
-"""The simulated multiscopic rig: procedural textured scenes with exact ground truth, ideal
-(rectified) and raw (own intrinsics, distortion, pose error) cameras, calibration boards."""
+"""The simulated multiscopic rig: procedural textured scenes with exact ground truth.
+
+Public API (a contract for the calibration, learner and daemon stages)::
+
+    rig = SimRig(SimConfig(views=("left", "center", "right"), seed=0))
+    mv = rig.capture()            # live: renders at scene time, then advances it by 1/fps
+    mv = rig.render(t=1.5, output="raw")   # any instant, ideal or raw, without advancing
+    rig.ideal_cameras, rig.raw_cameras     # view → SimCamera (the TRUE raw parameters)
+    img = render_board(rig.raw_cameras["left"], "checkerboard", 9, 6, 0.025, rvec, tvec)
+    poses = random_board_poses(20, seed=0, cameras=rig.raw_cameras)
+    obj = board_object_points("checkerboard", 9, 6, 0.025)
+
+Modules: config (SimConfig + validation), textures (dead leaves + 1/f noise), cameras
+(SimCamera, ideal and raw camera sets), render (planes → image: homography warps, z-buffer,
+supersampling, lens distortion by one remap), scene (random drifting layouts), truth (exact
+disparity and occlusion by ray casting), board (checkerboard / ChArUco), rig (SimRig).
+A SimRig is not thread-safe: use it from one thread (e.g. the capture thread).
+"""
 
 from capture.sim.board import board_object_points, random_board_poses, render_board
 from capture.sim.cameras import SimCamera
