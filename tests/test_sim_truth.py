@@ -158,3 +158,35 @@ def test_depth_pass_matches_independent_ray_casting():
     got = mv.gt_disparity[v.astype(int), u.astype(int)]
     assert np.isfinite(best).all()
     assert np.abs(got - expected).max() < 1e-3
+
+
+def test_raw_center_view_matches_ideal_through_true_parameters():
+    """Sample the raw center image where the TRUE raw camera sees each ideal center pixel's 3-D
+    point: it reproduces the ideal image (so raw images are the same scene, distorted by exactly
+    the published parameters); with the nominal, error-free camera it does not."""
+    from capture.sim import SimCamera
+
+    rig = SimRig(SimConfig(seed=23, **SMALL, raw_width=400, raw_height=240))
+    ideal, raw = rig.render(), rig.render(output="raw")
+    gt = ideal.gt_disparity
+    cam_i, cam_r = rig.ideal_cameras["center"], rig.raw_cameras["center"]
+    H, W = gt.shape
+    us, vs = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    z = cam_i.K[0, 0] * rig.cfg.baseline_m / gt.astype(np.float64)
+    rays = np.stack([us, vs, np.ones_like(us)], axis=-1) @ np.linalg.inv(cam_i.K).T
+    X = (rays * z[..., None]).reshape(-1, 3)
+    valid = ~depth_edges(gt, radius=3)
+
+    def err(cam) -> float:
+        uv = cam.project(X).reshape(H, W, 2).astype(np.float32)
+        sampled = cv2.remap(raw.images["center"].astype(np.float32), uv[..., 0], uv[..., 1],
+                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        e = np.abs(sampled - ideal.images["center"].astype(np.float32)).mean(axis=-1)
+        inside = (uv[..., 0] > 1) & (uv[..., 0] < cam.width - 2) & (uv[..., 1] > 1) & (uv[..., 1] < cam.height - 2)
+        return float(e[valid & inside].mean())
+
+    nominal = SimCamera("nominal", cam_r.K, np.zeros(5), np.eye(3), np.zeros(3), cam_r.width, cam_r.height)
+    exact = err(cam_r)
+    # residual = three bilinear resamplings of a texture with detail at the pixel scale
+    assert exact < 7.0
+    assert err(nominal) > 3.0 * exact
