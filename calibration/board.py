@@ -9,8 +9,8 @@ Spec strings (``parse_board``):
   size, so (COLS−1)×(ROWS−1) inner corners), square and marker side in mm, an ArUco dictionary
   name such as ``DICT_4X4_50``.
 
-Board frame: corner (0, 0) at the origin, x along columns, y along rows, z = 0 on the board, in
-metres. Every detection carries corner *ids* into that layout, so views that see different parts
+Board frame: x along columns, y along rows, z = 0 on the board, in metres; origin at the first
+inner corner (checkerboard) or the outer top-left corner of the squares (ChArUco, as OpenCV). Every detection carries corner *ids* into that layout, so views that see different parts
 of a ChArUco board can be matched corner by corner.
 """
 
@@ -72,7 +72,10 @@ class BoardSpec:
         """(n_corners, 3) float32 board-frame corner positions (m), indexed by corner id.
 
         Ids run along a row first (id = row·cols_inner + col), which is both OpenCV's checkerboard
-        order and its ChArUco corner order."""
+        order and its ChArUco corner order. The checkerboard's origin is its first inner corner;
+        a ChArUco board's is the outer corner of its squares (OpenCV's CharucoBoard frame)."""
+        if self.kind == "charuco":
+            return np.asarray(charuco_board(self).getChessboardCorners(), np.float32).reshape(-1, 3)
         c, r = self.corner_grid
         xs, ys = np.meshgrid(np.arange(c), np.arange(r))
         pts = np.stack([xs.ravel(), ys.ravel(), np.zeros(c * r)], axis=1) * self.square_m

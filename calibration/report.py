@@ -172,9 +172,9 @@ def preview_image(views: dict[str, np.ndarray], order: list[str], every_px: int 
     ``every_px`` rows, across all views — a matching feature must sit on the same line."""
     row = np.concatenate([views[v] for v in order], axis=1).copy()
     h = row.shape[0]
-    for y in range(every_px // 2, h, every_px):
-        row[y, :, :] = (0, 255, 0) if (y // every_px) % 2 == 0 else (255, 0, 255)
     for i in range(1, len(order)):  # a dark separator between the views
         x = i * views[order[0]].shape[1]
         row[:, max(0, x - 1):x + 1] = 0
+    for y in range(every_px // 2, h, every_px):  # unbroken across every view
+        row[y, :, :] = (0, 255, 0) if (y // every_px) % 2 == 0 else (255, 0, 255)
     return row

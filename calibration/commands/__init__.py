@@ -1,0 +1,1 @@
+"""`rigd` subcommands of the calibration package (``calibrate``)."""
