@@ -123,6 +123,8 @@ class GrblRail(Rail):
         banner_timeout_s: how long to wait for ``Grbl 1.1…`` after open and after a soft reset.
         reply_timeout_s: how long one line may wait for its ``ok``/``error`` (not moves).
         poll_s: status polling interval while waiting for a move.
+        passive: open only to look (``rigd rail status``): no unlock, homing or modal setup,
+            so an alarm stays visible instead of being cleared.
     """
 
     backend = "grbl"
@@ -135,8 +137,10 @@ class GrblRail(Rail):
         banner_timeout_s: float = 2.5,
         reply_timeout_s: float = 2.0,
         poll_s: float = 0.02,
+        passive: bool = False,
     ):
         super().__init__(cfg)
+        self.passive = passive
         if not cfg.port:
             raise ConfigError("rail.port: the grbl backend needs a serial port or pyserial URL, got nothing")
         self._factory = serial_factory
@@ -388,6 +392,8 @@ class GrblRail(Rail):
             except RailError as e:
                 log.warning("rail %s: could not read settings: %s", port, e)
             self._check_settings()
+            if self.passive:
+                return
             if self.cfg.home_on_start:
                 self.home()
             elif st["state"].startswith("Alarm") or self._alarm is not None:

@@ -136,13 +136,16 @@ class TicRail(Rail):
         backend: a pyusb backend (tests hand in a fake ``usb.backend.IBackend``); None = libusb.
         find: seam for ``usb.core.find``.
         poll_s: variable polling interval while moving (also the command-timeout keep-alive).
+        passive: open only to look (``rigd rail status``): no speed settings, no energizing,
+            and close() leaves the motor as it was.
     """
 
     backend = "tic"
 
     def __init__(self, cfg: RailConfig, *, backend: Any = None, find: Callable[..., Any] | None = None,
-                 poll_s: float = 0.02, usb_timeout_ms: int = 500):
+                 poll_s: float = 0.02, usb_timeout_ms: int = 500, passive: bool = False):
         super().__init__(cfg)
+        self.passive = passive
         self._usb_backend = backend
         self._find = find
         self._poll = poll_s
@@ -242,6 +245,9 @@ class TicRail(Rail):
         self.serial = str(dev.serial_number)
         self._dev = dev
         self._lost = False
+        if self.passive:
+            self.read_variables()
+            return
         try:
             spm = self.cfg.steps_per_mm
             self._command(CMD_SET_MAX_SPEED, int(round(self.cfg.speed_mm_s * spm * 10_000)))
@@ -323,7 +329,8 @@ class TicRail(Rail):
         if self._dev is None:
             return
         try:
-            self.stop()
+            if not self.passive:
+                self.stop()
         finally:
             import usb.util
 

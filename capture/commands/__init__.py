@@ -1,0 +1,1 @@
+"""Bring-up subcommands of the rigd CLI: ``rigd devices`` and ``rigd rail``."""

@@ -1,0 +1,127 @@
+"""`rigd devices` and `rigd rail …` through the real CLI entry point, on fake device trees, the
+GRBL pty simulator and a fake pyusb backend — and on this machine, which has no devices."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import pytest
+
+from capture.commands import devices as devices_cmd
+from capture.commands import rail as rail_cmd
+from capture.discovery import list_cameras, list_tics, query_formats
+from rig.cli import main
+from rig.errors import ConfigError
+from tests.mocks.fake_usb import FakeTic, FakeUsbBackend
+from tests.mocks.grbl_sim import GrblSim
+
+
+def fake_tree(tmp_path):
+    dev, sys = tmp_path / "dev", tmp_path / "sys"
+    (dev / "v4l" / "by-id").mkdir(parents=True)
+    (dev / "v4l" / "by-path").mkdir(parents=True)
+    for n, name in ((0, "HD USB Camera"), (1, "HD USB Camera")):
+        (dev / f"video{n}").write_bytes(b"")
+        d = sys / "class" / "video4linux" / f"video{n}"
+        d.mkdir(parents=True)
+        (d / "name").write_text(name + "\n")
+    os.symlink("../../video0", dev / "v4l" / "by-id" / "usb-HD_USB_Camera_SN0001-video-index0")
+    os.symlink("../../video1", dev / "v4l" / "by-id" / "usb-HD_USB_Camera_SN0001-video-index1")
+    return str(dev), str(sys)
+
+
+def test_list_cameras_reads_names_and_stable_links(tmp_path):
+    dev, sys = fake_tree(tmp_path)
+    cams = list_cameras(dev, sys, probe=True)
+    assert [c.device for c in cams] == [f"{dev}/video0", f"{dev}/video1"]
+    assert cams[0].name == "HD USB Camera"
+    assert cams[0].by_id == [f"{dev}/v4l/by-id/usb-HD_USB_Camera_SN0001-video-index0"]
+    # a plain file is not a V4L2 node: the ioctl fails and becomes a note, not a crash
+    assert cams[0].is_capture is None and "cannot query formats" in cams[0].note
+    with pytest.raises(OSError):
+        query_formats(f"{dev}/video0")
+
+
+def test_list_tics_with_fake_backend():
+    tics, note = list_tics(backend=FakeUsbBackend([FakeTic(serial="00998877", product=0x00C9)]))
+    assert note == "" and [(t.product, t.serial) for t in tics] == [("T249", "00998877")]
+
+
+def test_devices_render_with_everything_and_with_nothing(tmp_path):
+    dev, sys = fake_tree(tmp_path)
+    found = devices_cmd.collect(probe=False, dev_root=dev, sys_root=sys,
+                                usb_backend=FakeUsbBackend([FakeTic(serial="42")]))
+    text = devices_cmd.render(found)
+    assert "by-id: " + dev + "/v4l/by-id/usb-HD_USB_Camera_SN0001-video-index0" in text
+    assert "Tic T834  serial 42" in text and "rail.serial_number" in text
+    empty = devices_cmd.render({"cameras": [], "serial_ports": [], "tics": [], "tic_note": ""})
+    assert "none found (no /dev/video* nodes)" in empty and "ttyUSB" in empty and "vendor 1ffb" in empty
+
+
+def test_rigd_devices_on_this_machine(capsys):
+    assert main(["devices"]) == 0
+    out = capsys.readouterr().out
+    assert "Cameras (V4L2):" in out and "Serial ports:" in out and "Tic controllers" in out
+    assert main(["devices", "--json", "--no-probe"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert set(data) == {"cameras", "serial_ports", "tics", "tic_note"}
+
+
+def rig_file(tmp_path, port: str, limits=(0.0, 100.0)) -> str:
+    p = tmp_path / "rig.yaml"
+    p.write_text(
+        "kind: moving-eye\ncameras:\n  center:\n    source: /dev/video0\n"
+        f"rail:\n  backend: grbl\n  port: {port}\n  speed_mm_s: 1000\n  timeout_s: 2\n"
+        f"  soft_limits_mm: [{limits[0]}, {limits[1]}]\n  stops_mm: [0, 40, 80]\n"
+    )
+    return str(p)
+
+
+def test_rail_move_and_status_through_the_cli(tmp_path, capsys):
+    # banner_on_open: an Arduino that resets on open, so the default banner wait ends at once
+    with GrblSim(banner_on_open=True) as sim:
+        path = rig_file(tmp_path, sim.port)
+        assert main(["rail", "move", "40", "--rig", path]) == 0
+        out = capsys.readouterr().out
+        assert "moved to 40.000 mm" in out and "Idle" in out and sim.x == pytest.approx(40.0)
+        assert main(["rail", "status", "--rig", path]) == 0
+        assert "position 40.000 mm" in capsys.readouterr().out
+
+
+def test_rail_status_does_not_clear_an_alarm(tmp_path, capsys):
+    with GrblSim(alarm_on_boot=True, banner_on_open=True) as sim:
+        assert main(["rail", "status", "--port", sim.port]) == 0
+        assert "Alarm" in capsys.readouterr().out
+        assert "$X" not in sim.received and sim.moves == []
+        assert main(["rail", "unlock", "--port", sim.port]) == 0
+        assert "$X" in sim.received
+
+
+def test_rail_errors_are_one_line(tmp_path, capsys):
+    with GrblSim() as sim:
+        path = rig_file(tmp_path, sim.port)
+        assert main(["rail", "move", "150", "--rig", path]) == 2
+        err = capsys.readouterr().err
+        assert "outside rail.soft_limits_mm [0, 100]" in err and err.count("\n") == 1
+        assert sim.opens == 0  # refused before the port was touched
+    assert main(["rail", "status"]) == 2
+    assert "no rail configured" in capsys.readouterr().err
+    assert main(["rail", "status", "--port", "/dev/ttyNOPE9"]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(["rail", "move", "--port", "/dev/ttyNOPE9"]) == 2
+    assert "expected a target in mm" in capsys.readouterr().err
+
+
+def test_rail_home_on_a_tic_through_run(capsys):
+    tic = FakeTic(serial="7")
+    args = argparse.Namespace(action="home", mm=None, rig=None, port=None, backend="tic",
+                              serial_number="7")
+    assert rail_cmd.run(args, backend=FakeUsbBackend([tic]), poll_s=0.01) == 0
+    assert "position 0.000 mm (known)" in capsys.readouterr().out
+    assert (0x97, 0) in tic.commands and not tic.energized  # homed, then left safe
+    with pytest.raises(ConfigError, match="no alarm lock"):
+        rail_cmd.run(argparse.Namespace(action="unlock", mm=None, rig=None, port=None,
+                                        backend="tic", serial_number="7"),
+                     backend=FakeUsbBackend([tic]), poll_s=0.01)
