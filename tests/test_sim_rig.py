@@ -220,3 +220,14 @@ def test_depth_range_holds_for_odd_configs_and_all_times(kw):
         d = rig.render(t=t).gt_disparity
         assert (d > 0).all(), "every pixel sees a surface"
         assert d.min() >= fb / cfg.max_depth_m - 1e-4 and d.max() <= fb / cfg.min_depth_m + 1e-4
+
+
+def test_edge_on_plane_is_invisible_not_an_error():
+    cam = SimCamera("c", np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]]), np.zeros(5),
+                    np.eye(3), np.zeros(3), 64, 48)
+    # the plane y = 0 (normal along y) contains the camera centre: seen edge-on
+    R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    edge_on = TexturedPlane(np.full((4, 4, 3), 200, np.uint8), R, np.array([-1.0, 0.0, 1.0]),
+                            (2.0, 2.0))
+    img = render_view(cam, [edge_on], supersample=2, background=(7, 7, 7))
+    assert (img == 7).all()

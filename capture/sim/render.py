@@ -75,7 +75,10 @@ def plane_to_pixel(K: np.ndarray, R: np.ndarray, t: np.ndarray, plane: TexturedP
 
 
 def _bbox(G: np.ndarray, plane: TexturedPlane, width: int, height: int):
-    """Integer pixel bounding box (x0, y0, x1, y1) of the plane's image, clipped; None if empty."""
+    """Integer pixel bounding box (x0, y0, x1, y1) of the plane's image, clipped; None if empty
+    or if the plane is seen exactly edge-on (G singular: it covers no pixel area)."""
+    if abs(np.linalg.det(G)) <= 1e-12 * max(1.0, float(np.abs(G).max())) ** 3:
+        return None
     w, h = plane.size_m
     corners = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], dtype=np.float64)
     p = corners @ G.T
