@@ -124,7 +124,10 @@ class Pipeline:
     buffer: the ring buffer that receives every rectified scene (or None, e.g. record-only).
     record: optional callable run on its own thread for every rectified scene (the recorder).
     on_scene: optional cheap callback run on the buffer thread after each push (latest scene).
-    size: (height, width) working size; scenes of another size are resized.
+    size: (height, width) working size; rectified scenes of another size are resized.
+    max_scenes: stop capturing after this many view sets (``finished`` is set).
+    require_rectified: refuse raw scenes (training needs rectified views; recording raw
+        frames does not).
     """
 
     def __init__(
@@ -138,6 +141,7 @@ class Pipeline:
         size: tuple[int, int] | None = None,
         record_queue: int = 8,
         max_scenes: int | None = None,
+        require_rectified: bool = True,
     ):
         self.source = source
         self.rectifier = rectifier
@@ -146,6 +150,7 @@ class Pipeline:
         self.on_scene = on_scene
         self.size = size or ((buffer.height, buffer.width) if buffer is not None else None)
         self.max_scenes = max_scenes
+        self.require_rectified = require_rectified
         self._raw = Mailbox(2)
         self._rect = Mailbox(2)
         self._rec_box = Mailbox(record_queue)
@@ -266,9 +271,9 @@ class Pipeline:
             try:
                 if not mv.rectified and self.rectifier is not None:
                     mv = self.rectifier(mv)
-                if not mv.rectified:
+                if not mv.rectified and self.require_rectified:
                     raise ValueError("scene is not rectified and no rectifier is set")
-                if self.size is not None:
+                if self.size is not None and mv.rectified:
                     mv = resize_multiview(mv, *self.size)
             except Exception as e:
                 st.errors += 1

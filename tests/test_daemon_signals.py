@@ -102,3 +102,21 @@ def test_bad_bounds_are_one_line_errors(tmp_path, bad):
     assert p.returncode == 2
     assert err.strip().splitlines()[-1].startswith("rigd finetune: error: --")
     assert "Traceback" not in err
+
+
+def test_capture_command_speaks_sd_notify(tmp_path):
+    """`rigd capture` (the rigd-capture.service) runs on the same pipeline and notifies."""
+    rig = tmp_path / "rig.yaml"
+    rig.write_text("kind: sim\nrectify: {width: 96, height: 64}\nsim: {focal_px: 80.0, fps: 20.0}\n")
+    notify = NotifySocket(tmp_path)
+    p = rigd(["capture", "--rig", str(rig), "--out", str(tmp_path / "out"), "--scenes", "3",
+              "--quiet"], env={"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "500000"})
+    while p.poll() is None:
+        notify.poll(0.2)
+    out, err = p.communicate()
+    notify.poll(0.3)
+    notify.close()
+    assert p.returncode == 0, err[-2000:]
+    assert "captured 3 scene(s)" in out
+    assert {"READY", "STATUS", "STOPPING"} <= notify.keys()
+    assert len(list((tmp_path / "out").iterdir())) == 3

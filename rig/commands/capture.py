@@ -39,9 +39,17 @@ def _progress(n: int, total: int | None, t0: float, nbytes: int, quiet: bool) ->
 
 
 def run(args: argparse.Namespace) -> int:
+    """Capture through the daemon's pipeline: source → rectify → recorder, one thread each, so
+    a slow disk drops (and counts) scenes instead of stalling the cameras. Tells systemd
+    READY=1 / STATUS= / WATCHDOG=1 / STOPPING=1 when run as a Type=notify service."""
+    import threading
+
     from capture.recorder import SceneWriter
     from capture.source import make_source
     from rig.config import load_rig
+    from rig.daemon import PacedSource
+    from rig.pipeline import Pipeline
+    from rig.sdnotify import Notifier
     from rig.signals import GracefulStop
 
     if args.scenes is not None and args.scenes <= 0:
@@ -54,28 +62,57 @@ def run(args: argparse.Namespace) -> int:
     writer = SceneWriter(args.out)
     rectifier = _rectifier(cfg, args.raw)
     source = make_source(cfg)
-    t0 = time.monotonic()
-    with GracefulStop() as stop, source:
-        while not stop.requested:
+    if cfg.kind == "sim":
+        source = PacedSource(source, cfg.sim.fps)  # a real rig's pace, not a spinning renderer
+    notifier = Notifier.from_env()
+    enough = threading.Event()
+    lock = threading.Lock()
+
+    def record(mv):
+        with lock:  # exactly --scenes N, however many the pipeline still holds at the end
             if args.scenes is not None and writer.written >= args.scenes:
-                break
+                return
+            path = writer.write(mv)
+        log.debug("scene written: %s", path)
+        _progress(writer.written, args.scenes, t0, writer.bytes_written, args.quiet)
+        if args.scenes is not None and writer.written >= args.scenes:
+            enough.set()
+
+    pipe = Pipeline(source, rectifier=rectifier, record=record, record_queue=16,
+                    require_rectified=False)
+    t0 = time.monotonic()
+    with GracefulStop() as stop:
+        pipe.start()
+        notifier.ready(f"recording to {args.out}")
+        wd = notifier.watchdog_interval_s
+        tick = min(1.0, wd) if wd else 1.0
+        while not stop.requested and not enough.is_set():
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
-            mv = source.capture()
-            if rectifier is not None:
-                mv = rectifier(mv)
-            path = writer.write(mv)
-            log.debug("scene written: %s", path)
-            _progress(writer.written, args.scenes, t0, writer.bytes_written, args.quiet)
+            stop.event.wait(tick)
+            st = pipe.stats()
+            notifier.status(
+                f"{writer.written} scenes, capture {st['capture_rate']:.1f} fps, "
+                f"dropped {int(st['dropped_before_record'] + st['dropped_before_rectify'])}, "
+                f"capture errors {int(st['capture_errors'])}"
+            )
+            if wd and pipe.threads_alive() == 4:
+                notifier.watchdog()  # only while every stage lives: a dead one gets us restarted
+        notifier.stopping()
+        stuck = pipe.stop(timeout_s=8.0)
+    notifier.close()
     if not args.quiet:
         sys.stderr.write("\n")
     dt = time.monotonic() - t0
+    st = pipe.stats()
     why = f" (stopped by {stop.signal_name})" if stop.signal_name else ""
+    dropped = int(st["dropped_before_record"] + st["dropped_before_rectify"])
     print(
         f"captured {writer.written} scene(s) to {args.out} in {dt:.1f} s "
         f"({writer.bytes_written / 1e6:.1f} MB, {writer.written / max(dt, 1e-9):.2f} scenes/s){why}"
+        + (f"; {dropped} scene(s) dropped (the disk was slower than the rig)" if dropped else "")
     )
-    return 0
+    return 1 if stuck else 0
 
 
 def _rectifier(cfg, raw: bool):
