@@ -352,3 +352,30 @@ def load_calibration(
                     f"re-calibrate at this resolution or set the camera's width/height back"
                 )
     return cal
+
+
+def load_for_rig(cfg) -> Calibration:
+    """Load ``cfg.calibration`` (a :class:`rig.config.RigConfig`) and check it fits that rig:
+    its camera names (multi-eye, sim), stop count (moving-eye) and raw image sizes."""
+    if not cfg.calibration:
+        raise DataError(f"rig {cfg.name!r} has no calibration file; run `rigd calibrate` and set "
+                        f"`calibration: FILE` in the rig file")
+    if cfg.kind == "multi-eye":
+        sizes = {v: (c.width, c.height) for v, c in cfg.cameras.items()}
+        return load_calibration(cfg.calibration, views=list(cfg.cameras), image_size=sizes)
+    if cfg.kind == "sim":
+        from capture.sim.config import SimConfig
+
+        sim = SimConfig()  # the sim source renders raw frames at the SimConfig default size
+        return load_calibration(cfg.calibration, views=list(cfg.sim.views),
+                                image_size=(sim.raw_width, sim.raw_height))
+    (cam,) = cfg.cameras.values()  # moving-eye: one camera, validated by the rig loader
+    cal = load_calibration(cfg.calibration, image_size=(cam.width, cam.height))
+    stops = len(cfg.rail.stops_mm) if cfg.rail is not None else len(cal.cameras)
+    if len(cal.cameras) != stops:
+        raise DataError(
+            f"calibration {cfg.calibration!r}: made for {len(cal.cameras)} rail stops "
+            f"({', '.join(cal.views)}), the rail has {stops}; re-calibrate after changing "
+            f"rail.stops_mm"
+        )
+    return cal

@@ -2,7 +2,8 @@
 
 Undistortion, the common rotation, the crop and the resize are all folded into one fixed-point
 map per view (``cv2.initUndistortRectifyMap`` straight to the working size, CV_16SC2), so a view
-costs exactly one ``cv2.remap`` — into a buffer allocated once. Fixed-point maps (1/32 px
+costs exactly one ``cv2.remap`` straight into its output array (allocated once with
+``reuse_buffers=True``). Fixed-point maps (1/32 px
 interpolation steps) are about twice as fast as float maps at no visible cost.
 """
 
@@ -22,12 +23,16 @@ class Rectifier:
     """Rectify Multiviews with a calibration.
 
     calib: the rig's calibration. views: subset of its views to rectify (default all).
-    reuse_buffers: True writes every call into the same preallocated output arrays (the
-        returned images stay valid until the next call — copy them to keep them); False gives
-        fresh arrays each call.
+    reuse_buffers: True writes every call into the same output arrays, allocated once (the
+        returned images stay valid only until the next call); False (default) remaps into
+        fresh arrays each call. The default is False because the daemon's pipeline hands each
+        rectified scene through queues to the ring buffer and the recorder on other threads,
+        which may still hold the previous scene when the next one is rectified; the cost is
+        small (see benchmarks/bench_rectify.py). Use True in a loop that consumes or copies
+        each result before the next call.
     """
 
-    def __init__(self, calib: Calibration, views=None, reuse_buffers: bool = True):
+    def __init__(self, calib: Calibration, views=None, reuse_buffers: bool = False):
         self.calib = calib
         self.views = list(views) if views is not None else calib.views
         unknown = [v for v in self.views if v not in calib.cameras]
@@ -42,7 +47,8 @@ class Rectifier:
             c = calib.cameras[v]
             self.maps[v] = cv2.initUndistortRectifyMap(
                 c.K, c.dist, c.R, calib.K_rect, (W, H), cv2.CV_16SC2)
-        self._buffers = {v: np.empty((H, W, 3), np.uint8) for v in self.views}
+        self._buffers = ({v: np.empty((H, W, 3), np.uint8) for v in self.views}
+                         if reuse_buffers else {})
 
     def remap_view(self, view: str, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """One raw (h, w, 3) uint8 image of ``view`` → rectified (H, W, 3) uint8 (into ``out``)."""

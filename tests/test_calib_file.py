@@ -112,3 +112,20 @@ def test_missing_and_malformed_files(tmp_path):
     bad.write_text("format: [unclosed\n")
     with pytest.raises(DataError, match="malformed YAML"):
         load_calibration(bad)
+
+
+def test_load_for_rig_checks_cameras_and_sizes(tmp_path):
+    from calibration.calibfile import load_for_rig
+    from rig.config import parse_rig
+
+    path = save_calibration(_calibration(), tmp_path / "calib.yaml")
+    cams = {v: {"source": f"/dev/video{i}", "width": 640, "height": 360}
+            for i, v in enumerate(["left", "center", "right"])}
+    cfg = parse_rig({"kind": "multi-eye", "cameras": cams, "calibration": str(path)})
+    assert load_for_rig(cfg).views == ["left", "center", "right"]
+    cams["left"]["width"], cams["left"]["height"] = 1280, 720
+    with pytest.raises(DataError, match=r"'left' was calibrated at 640×360, it now delivers 1280×720"):
+        load_for_rig(parse_rig({"kind": "multi-eye", "cameras": cams, "calibration": str(path)}))
+    two = {v: c for v, c in cams.items() if v != "left"}
+    with pytest.raises(DataError, match="made for 3 cameras"):
+        load_for_rig(parse_rig({"kind": "multi-eye", "cameras": two, "calibration": str(path)}))

@@ -192,11 +192,16 @@ def test_rectifier_output_multiview(equal):
     assert m1.dtype == np.int16 and m1.shape == (H, W, 2) and m2.shape == (H, W)
     bare = cv2.remap(raw.images["right"], m1, m2, cv2.INTER_LINEAR)
     np.testing.assert_array_equal(mv.images["right"], bare)
-    # buffers are reused: the next call writes into the same arrays
+    # by default every call gets its own arrays (scenes wait in queues on other threads) …
+    kept = mv.images["center"].copy()
     again = rect(raw)
-    assert again.images["center"] is mv.images["center"]
-    fresh = Rectifier(cal, reuse_buffers=False)
-    assert fresh(raw).images["center"] is not fresh(raw).images["center"]
+    assert again.images["center"] is not mv.images["center"]
+    np.testing.assert_array_equal(mv.images["center"], kept)
+    # … and with reuse_buffers the output arrays are allocated once and written in place
+    reuse = Rectifier(cal, reuse_buffers=True)
+    first = reuse(raw).images["center"]
+    assert reuse(raw).images["center"] is first
+    np.testing.assert_array_equal(first, kept)
 
 
 def test_rectifier_refuses_wrong_size_and_missing_view(equal):
