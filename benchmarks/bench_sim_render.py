@@ -12,6 +12,7 @@ core"); ``--threads 0`` leaves OpenCV's default.
 from __future__ import annotations
 
 import argparse
+import time
 
 import cv2
 import numpy as np
@@ -65,6 +66,15 @@ def main(argv: list[str] | None = None) -> None:
     raw_first = time_it(lambda: SimRig(cfg).render(output="raw"), 1, warmup=0)
     raw = time_it(lambda: rig.render(output="raw"), reps)
     scene = time_it(rig.new_scene, max(2, reps // 3), warmup=0)
+    # live: per-capture times across layout switches (next layout built ahead, one texture
+    # per capture), so the worst frame is what a live consumer sees
+    live_rig = SimRig(SimConfig(width=w, height=h, seed=2, relayout_every=10))
+    live = []
+    for _ in range(12 if a.quick else 30):
+        t0 = time.perf_counter()
+        live_rig.capture()
+        live.append(time.perf_counter() - t0)
+    live.sort()
     base = remap3["median_s"]
     rows = [
         ["baseline: cv2.remap of the 3 frames", base, 1.0],
@@ -77,6 +87,9 @@ def main(argv: list[str] | None = None) -> None:
          raw["median_s"] / base],
         ["raw render incl. rig + map build (first)", raw_first["median_s"], raw_first["median_s"] / base],
         ["new_scene (layout + textures)", scene["median_s"], scene["median_s"] / base],
+        ["live capture(), relayout every 10: median", live[len(live) // 2],
+         live[len(live) // 2] / base],
+        ["live capture(), relayout every 10: worst", live[-1], live[-1] / base],
     ]
     report("bench_sim_render", ["stage", "median_s", "ratio_to_remap3"], rows,
            extra={"size": a.size, "views": list(cfg.views), "repeats": reps,

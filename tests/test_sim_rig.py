@@ -231,3 +231,16 @@ def test_edge_on_plane_is_invisible_not_an_error():
                             (2.0, 2.0))
     img = render_view(cam, [edge_on], supersample=2, background=(7, 7, 7))
     assert (img == 7).all()
+
+
+def test_live_relayout_is_built_ahead_and_equals_new_scene():
+    live = SimRig(small(seed=4, n_surfaces=2, relayout_every=5))
+    frames = [live.capture() for _ in range(5)]
+    # the next layout's textures were built during the last captures, not all at the switch
+    assert live._pending is not None
+    switched = live.capture()
+    assert switched.extra["scene_index"] == 1 and frames[-1].extra["scene_index"] == 0
+    direct = SimRig(small(seed=4, n_surfaces=2, relayout_every=5))
+    direct.new_scene()
+    assert np.array_equal(switched.images["center"], direct.render(t=0.0).images["center"])
+    assert np.array_equal(switched.gt_disparity, direct.render(t=0.0).gt_disparity)

@@ -3,7 +3,10 @@
 Live behaviour of ``capture()``: it renders the scene at the current scene time, then advances the
 time by ``1/fps``; surfaces drift (bounded oscillation, see scene.py). Every
 ``cfg.relayout_every`` captures (0 = never) it first draws a fresh layout (``new_scene()``) and
-restarts the scene time at 0, so a long live run sees many scenes, not one.
+restarts the scene time at 0, so a long live run sees many scenes, not one. The next layout is
+built ahead in small steps (one step of ~0.05–0.1 s per capture, from the capture after a
+switch on), so a live source does not stall for a whole layout (~0.5 s); whatever is left at
+the switch is finished then. The result is the same layout that ``new_scene()`` would draw.
 
 Determinism: raw camera errors come from ``SeedSequence([seed, 1])`` and the k-th layout from
 ``SeedSequence([seed, 2, k])``; nothing depends on wall-clock time except the timestamps.
@@ -19,9 +22,23 @@ from capture.multiview import Multiview
 from capture.sim.cameras import SimCamera, make_ideal_cameras, make_raw_cameras
 from capture.sim.config import OUTPUTS, VIEW_OFFSETS, SimConfig, validate
 from capture.sim.render import render_plane_texture, render_view
-from capture.sim.scene import SceneLayout, random_layout
+from capture.sim.scene import SceneLayout, layout_builder
+from capture.sim.textures import run_steps
 from capture.sim.truth import center_depth, disparity_from_invdepth, occlusion_mask
 from rig.errors import ConfigError
+
+
+class _Done:
+    """A finished layout_builder: iterating it returns the layout at once."""
+
+    def __init__(self, layout: SceneLayout):
+        self.layout = layout
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        raise StopIteration(self.layout)
 
 
 class SimRig:
@@ -43,6 +60,7 @@ class SimRig:
         self.scene_time_s = 0.0
         self.captures = 0
         self.layout: SceneLayout
+        self._pending = None  # layout_builder of layout scene_index + 1, partly built
         self.new_scene()
 
     # -- scene control -------------------------------------------------------------------------
@@ -50,15 +68,36 @@ class SimRig:
     def new_scene(self) -> None:
         """Draw the next random layout (deterministic from seed and a counter); time → 0."""
         self.scene_index += 1
-        rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 2, self.scene_index]))
-        self.layout = random_layout(self.cfg, rng)
+        builder = self._pending if self._pending is not None else self._builder(self.scene_index)
+        self._pending = None
+        self.layout = run_steps(builder)
         self.scene_time_s = 0.0
+
+    def _builder(self, index: int):
+        rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 2, index]))
+        return layout_builder(self.cfg, rng)
+
+    def _advance_pending(self) -> None:
+        """Take one step of building the next layout (live mode with relayout_every > 0)."""
+        if not self.cfg.relayout_every:
+            return
+        if self._pending is None:
+            self._pending = self._builder(self.scene_index + 1)
+        if self._pending is not None:
+            try:
+                next(self._pending)
+            except StopIteration as done:
+                # finished early: keep the result for new_scene()
+                layout = done.value
+                self._pending = iter(_Done(layout))
 
     def capture(self) -> Multiview:
         """Next live scene in ``cfg.output`` form; advances time by 1/fps (see module doc)."""
         every = self.cfg.relayout_every
         if every and self.captures and self.captures % every == 0:
             self.new_scene()
+        else:
+            self._advance_pending()
         mv = self.render()
         mv.seq = self.captures
         self.captures += 1

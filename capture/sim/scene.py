@@ -13,6 +13,7 @@ surfaces leaving the depth range.
 
 from __future__ import annotations
 
+from collections.abc import Generator
 from dataclasses import dataclass
 
 import cv2
@@ -20,7 +21,7 @@ import numpy as np
 
 from capture.sim.config import SimConfig
 from capture.sim.render import TexturedPlane
-from capture.sim.textures import natural_texture
+from capture.sim.textures import natural_texture_steps, run_steps
 
 MAX_TEXTURE_SIDE = 1400
 
@@ -76,15 +77,16 @@ def _rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return Ry @ Rx @ Rz
 
 
-def _texture_for(rng: np.random.Generator, size_m, nearest_z: float, focal_px: float) -> np.ndarray:
-    """Texture at about one texel per output pixel where the surface is nearest."""
+def _texture_for(rng: np.random.Generator, size_m, nearest_z: float, focal_px: float):
+    """Texture at about one texel per output pixel where the surface is nearest (in steps:
+    a generator that returns the (Ht, Wt, 3) uint8 texture)."""
     texel = nearest_z / focal_px
     wt = int(np.clip(round(size_m[0] / texel), 16, MAX_TEXTURE_SIDE))
     ht = int(np.clip(round(size_m[1] / texel), 16, MAX_TEXTURE_SIDE))
-    return natural_texture(rng, ht, wt)
+    return natural_texture_steps(rng, ht, wt)
 
 
-def _background(cfg: SimConfig, rng: np.random.Generator) -> Surface:
+def _background(cfg: SimConfig, rng: np.random.Generator) -> Generator[None, None, Surface]:
     # Covers ±45° horizontally and ±33° vertically: wider than the ideal view and than the raw
     # cameras' (wider, distorted, slightly rotated) views. It sits in the far part of the depth
     # range, tilted little enough that its far edge stays within max_depth_m.
@@ -96,14 +98,24 @@ def _background(cfg: SimConfig, rng: np.random.Generator) -> Surface:
     centre = np.array([0.0, 0.0, z])
     s = Surface(np.zeros((1, 1, 3), np.uint8), R, centre, (w, h), np.zeros(3))
     nearest = float(s.corners0()[:, 2].min())
-    s.texture = _texture_for(rng, (w, h), nearest, cfg.focal_px)
+    s.texture = yield from _texture_for(rng, (w, h), nearest, cfg.focal_px)
     return s
 
 
 def random_layout(cfg: SimConfig, rng: np.random.Generator) -> SceneLayout:
     """Draw a layout (see module docstring); deterministic given ``rng``'s state."""
+    return run_steps(layout_builder(cfg, rng))
+
+
+def layout_builder(cfg: SimConfig, rng: np.random.Generator) -> Generator[None, None, SceneLayout]:
+    """random_layout in steps of about 0.05–0.1 s (textures are the costly part), returns the
+    layout.
+
+    Lets a live source spread the cost of the next layout over several frames; the result is
+    identical to random_layout's for the same generator state.
+    """
     f, b = cfg.focal_px, cfg.baseline_m
-    background = _background(cfg, rng)
+    background = yield from _background(cfg, rng)
     z_back = float(background.corners0()[:, 2].min())
     d_near = f * b / cfg.min_depth_m
     d_far = f * b / (cfg.min_depth_m + 0.8 * (z_back - cfg.min_depth_m))
@@ -162,6 +174,6 @@ def random_layout(cfg: SimConfig, rng: np.random.Generator) -> SceneLayout:
             k = s.centre[2] / z  # keep the image size while moving in depth
             s.size_m = (size[0] * k, size[1] * k)
             zs = s.corners0()[:, 2]
-        s.texture = _texture_for(rng, s.size_m, float(zs.min() - abs(amplitude[2])), f)
+        s.texture = yield from _texture_for(rng, s.size_m, float(zs.min() - abs(amplitude[2])), f)
         surfaces.append(s)
     return SceneLayout(surfaces)

@@ -10,8 +10,13 @@ periodic.
 
 from __future__ import annotations
 
+from collections.abc import Generator
+from typing import TypeVar
+
 import cv2
 import numpy as np
+
+T = TypeVar("T")
 
 
 def pink_noise(rng: np.random.Generator, h: int, w: int, alpha: float = 1.0) -> np.ndarray:
@@ -35,6 +40,15 @@ def _leaf_radii(rng: np.random.Generator, n: int, r_min: float, r_max: float) ->
     return (a - rng.random(n) * (a - b)) ** -0.5
 
 
+def run_steps(steps: Generator[None, None, T]) -> T:
+    """Run a stepwise generator to the end and return its result."""
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
 def dead_leaves(rng: np.random.Generator, base: np.ndarray, palette_mean: np.ndarray,
                 coverage: float = 1.5, r_min: float = 2.0, max_leaves: int = 8000) -> np.ndarray:
     """Paint dead leaves over ``base`` ((h, w, 3) float32 in [0, 1]); returns a new image.
@@ -43,6 +57,13 @@ def dead_leaves(rng: np.random.Generator, base: np.ndarray, palette_mean: np.nda
         occlude earlier ones). Leaves are discs (70 %) and rotated rectangles (straight edges),
         drawn anti-aliased; colours scatter around ``palette_mean`` (3,).
     """
+    return run_steps(dead_leaves_steps(rng, base, palette_mean, coverage, r_min, max_leaves))
+
+
+def dead_leaves_steps(rng: np.random.Generator, base: np.ndarray, palette_mean: np.ndarray,
+                      coverage: float = 1.5, r_min: float = 2.0, max_leaves: int = 8000,
+                      chunk: int = 1500) -> Generator[None, None, np.ndarray]:
+    """dead_leaves in steps of ``chunk`` leaves (yields between them), returns the image."""
     h, w = base.shape[:2]
     r_max = max(r_min * 2.0, 0.2 * min(h, w))
     a, b = r_min**-2, r_max**-2
@@ -61,6 +82,8 @@ def dead_leaves(rng: np.random.Generator, base: np.ndarray, palette_mean: np.nda
     shift = 4  # sub-pixel precision bits for the anti-aliased drawing
     scale = 1 << shift
     for i in range(n):
+        if i and i % chunk == 0:
+            yield
         cx, cy = centres[i]
         r = radii[i]
         colour = tuple(float(c) for c in colours[i])
@@ -79,6 +102,13 @@ def dead_leaves(rng: np.random.Generator, base: np.ndarray, palette_mean: np.nda
 
 def natural_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     """(h, w, 3) uint8 RGB texture with natural-image statistics (see module docstring)."""
+    return run_steps(natural_texture_steps(rng, h, w))
+
+
+def natural_texture_steps(rng: np.random.Generator, h: int,
+                          w: int) -> Generator[None, None, np.ndarray]:
+    """natural_texture in steps of about equal cost (yields between them), returns the image;
+    the same generator state gives the same texture as natural_texture."""
     palette = rng.uniform(0.25, 0.75, 3).astype(np.float32)
     lum = pink_noise(rng, h, w, alpha=1.0)
     # Chroma varies slowly (steep spectrum): draw it at quarter size and upsample, which is
@@ -87,7 +117,9 @@ def natural_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     chroma = np.stack([pink_noise(rng, hq, wq, alpha=1.3) for _ in range(3)], axis=-1)
     chroma = cv2.resize(chroma, (w, h), interpolation=cv2.INTER_LINEAR)
     base = np.clip(palette * (1.0 + 0.35 * lum[..., None]) + 0.08 * chroma, 0.0, 1.0)
-    img = dead_leaves(rng, base.astype(np.float32), palette)
+    yield
+    img = yield from dead_leaves_steps(rng, base.astype(np.float32), palette)
+    yield
     # Fine luminance grain (steeper spectrum cut at the texel scale is not needed: the renderer
     # samples textures at about one texel per output pixel).
     grain = pink_noise(rng, h, w, alpha=0.8)
