@@ -293,6 +293,7 @@ class OpenCVCamera(Camera):
         """Say what is wrong before OpenCV turns it into a bare 'can't open'."""
         spec = self.spec
         if spec.kind == "device":
+            self._check_serial()
             if isinstance(spec.arg, str):
                 if not os.path.exists(spec.arg):
                     raise DeviceError(
@@ -307,6 +308,23 @@ class OpenCVCamera(Camera):
         if not folder.exists():
             raise DeviceError(
                 f"camera {self.name}: recording {str(folder)!r} not found; check the source path"
+            )
+
+    def _check_serial(self) -> None:
+        """With ``serial`` set, the node must be that camera: /dev/videoN numbers follow plug
+        order, so after a re-plug they can point at another camera of the rig."""
+        want = self.cfg.serial
+        if not want:
+            return
+        link = _by_id_for(self.spec.arg)
+        if link is None:
+            log.warning("camera %s: cannot verify serial %s of %s (no /dev/v4l/by-id link)",
+                        self.name, want, self.spec.arg)
+        elif want not in Path(link).name:
+            raise DeviceError(
+                f"camera {self.name}: {self.spec.arg} is {Path(link).name}, expected serial {want}; "
+                "the cameras were re-plugged or swapped: use /dev/v4l/by-id paths as sources "
+                "(`rigd devices`)"
             )
 
     def _connect(self) -> None:
@@ -551,12 +569,15 @@ class OpenCVCamera(Camera):
                 self._stop.wait(min(self._period_ns / 4e9, 0.02))
 
 
+BY_ID_DIR = Path("/dev/v4l/by-id")
+
+
 def _by_id_for(dev: Any) -> str | None:
     """The /dev/v4l/by-id link that points at ``dev`` (a /dev/videoN path or index), if any."""
     target = f"/dev/video{dev}" if isinstance(dev, int) else str(dev)
     if "/by-id/" in target:
         return target
-    folder = Path("/dev/v4l/by-id")
+    folder = BY_ID_DIR
     try:
         real = os.path.realpath(target)
         for link in sorted(folder.iterdir()):

@@ -4,6 +4,7 @@ with a fake VideoCapture handed in through the capture-factory seam."""
 from __future__ import annotations
 
 import logging
+import os
 import time
 
 import cv2
@@ -109,3 +110,20 @@ def test_camera_that_never_delivers_after_open_times_out_with_reason():
         with pytest.raises(DeviceError, match="no frame within 0.3 s"):
             cam.read(timeout_s=0.3, not_before_ns=time.monotonic_ns() + 10**9)
     assert len(made) >= 2  # it kept trying to reopen
+
+
+def test_serial_guards_against_swapped_video_nodes(tmp_path, monkeypatch):
+    import capture.opencv_camera as oc
+
+    by_id = tmp_path / "by-id"
+    by_id.mkdir()
+    os.symlink("/dev/video0", by_id / "usb-HD_USB_Camera_SN0002-video-index0")
+    monkeypatch.setattr(oc, "BY_ID_DIR", by_id)
+    factory, made = fake_factory()
+    right = OpenCVCamera(CameraConfig(**{**CFG, "serial": "SN0001"}), "right", capture_factory=factory)
+    with pytest.raises(DeviceError, match="is usb-HD_USB_Camera_SN0002-video-index0, expected serial SN0001"):
+        right.open()
+    assert made == []  # refused before opening the wrong camera
+    ok = OpenCVCamera(CameraConfig(**{**CFG, "serial": "SN0002"}), "center", capture_factory=factory)
+    with ok:
+        assert ok.identity == "SN0002"

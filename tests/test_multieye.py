@@ -74,7 +74,9 @@ def test_known_offsets_show_up_as_skew_and_sets_stay_within_bound(tmp_path):
     assert mv.camera_ids["left"].endswith(os.path.join("left", "%06d.png"))
     assert mv.camera_settings["center"]["fps"] == 20.0
     assert mvs[1].seq == 1 and mv.images["center"].shape == (48, 64, 3)
-    assert st["center.decoded"] == 4.0 and st["center.grabbed"] >= 4.0
+    # every attempted set decodes one frame per camera; sets lost to scheduling jitter count too
+    assert st["center.decoded"] == st["sets"] + st["dropped_sets"]
+    assert st["center.grabbed"] > st["center.decoded"]  # grabbed at full rate, decoded on demand
 
 
 def test_offset_beyond_bound_drops_sets_and_says_why(tmp_path):
