@@ -214,3 +214,26 @@ def test_rectifier_refuses_wrong_size_and_missing_view(equal):
     two = {v: raw.images[v] for v in ("center", "right")}
     with pytest.raises(DataError, match="missing"):
         rect(type(raw)(images=two, timestamps_ns={}, positions_m={}))
+
+
+def test_charuco_pair_calibrates_from_partly_seen_boards():
+    """ChArUco views matched corner by corner (ids), some corners hidden in one view."""
+    from calibration.board import parse_board
+    from calibration.pipeline import calibrate_rig
+    from tests.calib_sim_helpers import collinear_rig
+
+    board = parse_board("charuco:7x5:40:30:DICT_4X4_50")
+    rig = collinear_rig({"center": 0.0, "right": 50.0}, views=("center", "right"))
+    dets, _, _ = board_views(rig.raw_cameras, board, 7, seed=5, distance_m=(0.45, 0.9))
+    # hide a third of the right view's corners in every other frame (a finger, a glare)
+    for i, f in enumerate(sorted(dets["right"])):
+        if i % 2 == 0:
+            d = dets["right"][f]
+            keep = d.ids % 3 != 0
+            dets["right"][f] = type(d)(d.ids[keep], d.corners[keep])
+    res = calibrate_rig(board, dets, {v: (RAW_W, RAW_H) for v in dets}, (480, 270))
+    cal = res.calibration
+    assert cal.positions_m["right"] == pytest.approx(0.050, abs=5e-4)
+    for v, true in rig.raw_cameras.items():
+        assert cal.cameras[v].K[0, 0] == pytest.approx(true.K[0, 0], rel=0.005)
+    assert np.median(misalignment(cal, res.detections)["right"]) < 0.05
