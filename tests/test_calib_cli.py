@@ -156,3 +156,21 @@ def test_real_stereo_board_images(tmp_path):
 
     mis = misalignment(cal, res.detections)["right"]
     assert np.median(mis) < 0.2
+
+
+def test_collect_sim_source_has_the_rig_sources_raw_cameras():
+    """A calibration collected from the board-showing sim must fit the frames the sim rig's own
+    raw source delivers later: the same TRUE cameras."""
+    from calibration.board import parse_board
+    from calibration.commands.collect import SimBoardSource
+    from capture.source import SimSource
+    from rig.config import parse_rig
+
+    cfg = parse_rig({"kind": "sim", "sim": {"output": "raw", "seed": 4}})
+    rig_src, board_src = SimSource(cfg), SimBoardSource(cfg, parse_board("checkerboard:9x6:30"))
+    rig_src.open()
+    board_src.open()
+    for v, cam in rig_src.rig.raw_cameras.items():
+        other = board_src.rig.raw_cameras[v]
+        for name in ("K", "dist", "R", "t"):
+            np.testing.assert_array_equal(getattr(cam, name), getattr(other, name))

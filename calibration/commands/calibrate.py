@@ -127,8 +127,9 @@ def run(args: argparse.Namespace) -> int:
     if args.collect:
         from calibration.commands.collect import collect
 
-        collect(cfg if cfg is not None else load_rig(None), board, Path(args.images),
-                count=args.count, max_frames=args.max_frames)
+        if cfg is None:  # live capture needs a rig: the built-in sim (raw cameras, board shown)
+            cfg = load_rig(None)
+        collect(cfg, board, Path(args.images), count=args.count, max_frames=args.max_frames)
     folders = list_image_folders(args.images)
     kind = "moving-eye" if args.moving_eye or (cfg is not None and cfg.kind == "moving-eye") \
         else "multi-eye"
