@@ -205,6 +205,6 @@ def list_tics(backend: Any = None, find: Any = None) -> tuple[list[TicInfo], str
         try:
             info.serial = str(d.serial_number)
         except (usb.core.USBError, ValueError):
-            info.note = "serial number unreadable: permission denied? install the udev rule (systemd/)"
+            info.note = "serial number unreadable: permission denied? install systemd/99-rigd.rules (dialout group)"
         out.append(info)
     return out, ""

@@ -94,7 +94,7 @@ _ADVICE = (
     (
         re.compile(r"Permission denied|errno=13", re.I),
         "permission denied: add the user to the video group (sudo usermod -aG video $USER, then log "
-        "in again) or install the udev rule from systemd/",
+        "in again) or install systemd/99-rigd.rules",
     ),
     (
         re.compile(r"Device or resource busy|errno=16", re.I),

@@ -82,7 +82,7 @@ def test_missing_or_empty_recording_is_a_clear_error(tmp_path):
 def test_recording_vanishes_mid_run_and_comes_back(tmp_path):
     folder = tmp_path / "seq"
     pattern = write_image_sequence(folder, 200)
-    cam = OpenCVCamera(CameraConfig(source=pattern, fps=100), "right", pace=True,
+    cam = OpenCVCamera(CameraConfig(source=pattern, fps=100), "right", pace=True, loop=True,
                        min_stall_s=0.1, stall_periods=3, backoff_s=(0.02, 0.1))
     with cam:
         cam.read(timeout_s=3.0)

@@ -114,7 +114,7 @@ def test_not_found_wrong_serial_several_and_permission():
         rail_with(FakeTic(serial="1"), FakeTic(serial="2", address=6), serial_number=None).open()
     locked = FakeTic()
     locked.open_errno = errno.EACCES
-    with pytest.raises(RailError, match="udev rule"):
+    with pytest.raises(RailError, match="permission denied: install systemd/99-rigd.rules"):
         rail_with(locked).open()
 
 

@@ -104,7 +104,7 @@ def _open_error(port: str, e: Exception) -> RailError:
     if code == errno_mod.EACCES or "Permission denied" in text:
         return RailError(
             f"rail port {port}: permission denied; add the user to the dialout group "
-            "(sudo usermod -aG dialout $USER, then log in again) or install the udev rule from systemd/"
+            "(sudo usermod -aG dialout $USER, then log in again) or install systemd/99-rigd.rules"
         )
     if code in (errno_mod.EAGAIN, errno_mod.EBUSY) or "exclusively lock" in text or "busy" in text:
         return RailError(

@@ -119,8 +119,8 @@ def _usb_advice(e: Exception) -> str:
     text = str(e)
     # pyusb hides EACCES on string reads behind "The device has no langid (permission issue, …)".
     if code == errno_mod.EACCES or "Access denied" in text or "permission" in text.lower():
-        return ("permission denied: install a udev rule (SUBSYSTEM==\"usb\", ATTRS{idVendor}==\"1ffb\", "
-                "MODE=\"0660\", GROUP=\"plugdev\"; see systemd/) and re-plug")
+        return ("permission denied: install systemd/99-rigd.rules (Tic rule: vendor 1ffb, group "
+                "dialout), add the user to dialout, and re-plug the Tic")
     if code == errno_mod.ENODEV or "No such device" in text:
         return "the Tic disconnected (cable, power); position is unknown: reopen and home"
     if code == errno_mod.ETIMEDOUT or "timed out" in text.lower():
