@@ -232,6 +232,12 @@ class Daemon:
         source.open()
         rectifier = None if self.opts.data_dir else make_rectifier(self.cfg, source)
         first = self._first_scene(source, rectifier)
+        if not first.rectified:
+            where = f"--data {self.opts.data_dir}" if self.opts.data_dir else f"rig {self.cfg.name!r}"
+            raise DataError(
+                f"{where}: expected rectified scenes, got raw frames; fine-tuning needs rectified "
+                "views: record with a calibrated rig (`calibration:` in the rig file)"
+            )
         h, w = self._working_size(first)
         first = resize_multiview(first, h, w)
         self.buffer = RingBuffer(

@@ -195,3 +195,41 @@ def test_viewer_absent_then_present_then_gone_then_back():
         s.close(timeout_s=2.0)
         _kill(viewer)
     assert s.errors == 0
+
+
+def test_serve_binds_loopback_only():
+    """`--rerun serve` runs the rerun CLI's web viewer bound to 127.0.0.1 (the SDK's own
+    serve functions would listen on every interface)."""
+    if rerun_executable() is None:
+        pytest.skip("rerun CLI not installed")
+    grpc, web = _free_port(), _free_port()
+    s = RerunStream(StreamConfig(sink="serve", port=grpc, web_port=web, probe_interval_s=0.1)).start()
+    try:
+        assert s.cfg.url == f"rerun+http://127.0.0.1:{grpc}/proxy"
+        listening = _listening_ports()
+        assert listening.get(grpc) == {"127.0.0.1"}, listening.get(grpc)
+        assert _wait(lambda: (s.submit(_frame(0)), s.connects == 1)[1])
+    finally:
+        s.close(timeout_s=2.0)
+    assert grpc not in _listening_ports()  # the viewer went with the stream
+
+
+def _listening_ports() -> dict[int, set[str]]:
+    """port → local addresses of listening TCP sockets (IPv4 and IPv6), from /proc/net."""
+    out: dict[int, set[str]] = {}
+    for name, v6 in (("/proc/net/tcp", False), ("/proc/net/tcp6", True)):
+        try:
+            lines = open(name).read().splitlines()[1:]
+        except OSError:
+            continue
+        for ln in lines:
+            local, state = ln.split()[1], ln.split()[3]
+            if state != "0A":  # LISTEN
+                continue
+            addr, port = local.split(":")
+            if v6:
+                ip = "::" if set(addr) == {"0"} else ("::1" if addr.endswith("01000000") and set(addr[:24]) == {"0"} else addr)
+            else:
+                ip = ".".join(str(int(addr[i:i + 2], 16)) for i in (6, 4, 2, 0))
+            out.setdefault(int(port, 16), set()).add(ip)
+    return out

@@ -1,0 +1,86 @@
+"""`rigd finetune --data DIR`: the same daemon on recorded scenes (in-process)."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+
+import pytest
+
+from capture.recorder import SceneWriter
+from capture.sim import SimConfig, SimRig
+from rig.commands import finetune as cmd
+from rig.config import load_rig
+from rig.daemon import Daemon, DaemonOptions
+from rig.errors import ConfigError, DataError
+from rig.sdnotify import Notifier
+from tests.daemon_util import tiny_rig
+
+
+def _record(root, n: int, output: str = "ideal") -> None:
+    rig = SimRig(SimConfig(width=128, height=64, focal_px=100.0, seed=9, relayout_every=1,
+                           output=output, raw_width=128, raw_height=64))
+    w = SceneWriter(root)
+    for _ in range(n):
+        w.write(rig.capture())
+
+
+def test_finetunes_on_recorded_scenes(tmp_path):
+    data = tmp_path / "scenes"
+    _record(data, 4)
+    cfg = load_rig(tiny_rig(tmp_path))
+    d = Daemon(cfg, DaemonOptions(data_dir=str(data), steps=4), notifier=Notifier(None))
+    assert d.run(threading.Event()) == 0
+    r = d.result
+    assert r["steps_run"] == 4 and (tmp_path / "ck" / "latest.pt").exists()
+    assert r["source_replayed"] >= 4  # every recorded scene was read (and cycled)
+    assert r["start"] is not None and r["end"] is not None  # recorded ground truth scores it
+    assert d.buffer.views == ["left", "center", "right"] and (d.buffer.height, d.buffer.width) == (64, 128)
+
+
+def test_raw_recordings_and_empty_folders_are_clear_errors(tmp_path):
+    raw = tmp_path / "raw"
+    _record(raw, 1, output="raw")
+    cfg = load_rig(tiny_rig(tmp_path))
+    with pytest.raises(DataError, match="expected rectified scenes, got raw frames"):
+        Daemon(cfg, DaemonOptions(data_dir=str(raw), steps=1), notifier=Notifier(None))._setup()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match="no recorded scenes found"):
+        Daemon(cfg, DaemonOptions(data_dir=str(tmp_path / "empty"), steps=1),
+               notifier=Notifier(None))._setup()
+
+
+@pytest.mark.parametrize(
+    "words, sink, message",
+    [
+        (["save", "x.rrd"], "save", None),
+        (["connect"], "connect", None),
+        (["connect", "rerun+http://127.0.0.1:9999/proxy"], "connect", None),
+        (["serve"], "serve", None),
+        (["save"], None, "expected one FILE.rrd"),
+        (["save", "x.txt"], None, "ending in .rrd"),
+        (["connect", "http://x"], None, "rerun\\+http"),
+        (["tv"], None, "expected save FILE.rrd, connect"),
+    ],
+)
+def test_rerun_option_words(tmp_path, words, sink, message):
+    cfg = load_rig(None)
+    if message:
+        with pytest.raises(ConfigError, match=message):
+            cmd.stream_config(words, cfg)
+    else:
+        sc = cmd.stream_config(words, cfg)
+        assert sc.sink == sink
+        if sink == "connect" and len(words) == 2:
+            assert sc.url == words[1]
+
+
+def test_parser_requires_live_or_data():
+    p = argparse.ArgumentParser()
+    cmd.add_parser(p.add_subparsers(dest="command"))
+    a = p.parse_args(["finetune", "--live", "--steps", "3", "--rerun", "save", "a.rrd"])
+    assert a.live and a.steps == 3 and a.rerun == ["save", "a.rrd"] and a.func is cmd.run
+    with pytest.raises(SystemExit):
+        p.parse_args(["finetune", "--steps", "3"])
+    with pytest.raises(SystemExit):
+        p.parse_args(["finetune", "--live", "--steps", "3", "--duration", "4"])
