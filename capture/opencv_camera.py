@@ -245,6 +245,7 @@ class OpenCVCamera(Camera):
         if self._thread is not None:
             return
         self._stop.clear()
+        self._ended = None  # reopening a recording starts it again
         self._connect()  # the first open raises to the caller; later ones retry in the thread
         self._thread = threading.Thread(target=self._run, name=f"camera-{self.name}", daemon=True)
         self._thread.start()

@@ -137,3 +137,24 @@ def test_open_failure_names_the_camera_and_closes_the_others(tmp_path):
     with pytest.raises(DeviceError, match="camera right"):
         rig.open()
     assert rig.cameras["center"]._thread is None
+
+
+def test_close_unblocks_a_waiting_capture(tmp_path):
+    import threading
+
+    rig = make_rig(tmp_path, {"center": 0.0, "right": 25.0}, max_skew_s=0.005, timeout_s=30.0)
+    rig.open()
+    caught: list[Exception] = []
+
+    def cap():
+        try:
+            rig.capture()
+        except Exception as e:
+            caught.append(e)
+
+    t = threading.Thread(target=cap)
+    t.start()
+    time.sleep(0.2)
+    rig.close()
+    t.join(timeout=3.0)  # the capture would otherwise wait its 30 s timeout
+    assert not t.is_alive() and isinstance(caught[0], DeviceError)

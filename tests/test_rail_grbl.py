@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import threading
+import time
 
 import pytest
 import serial
@@ -200,3 +201,26 @@ def test_one_command_in_flight(sim):
         for t in threads:
             t.join(timeout=10)
         assert errors == [] and sim.received.count("G90") == 60
+
+
+def test_close_from_another_thread_unblocks_a_move(sim):
+    sim.stall_at_mm = 10.0
+    rail = GrblRail(cfg_for(sim.port, timeout_s=30.0), banner_timeout_s=0.2, reply_timeout_s=5.0, poll_s=0.01)
+    rail.open()
+    caught: list[Exception] = []
+
+    def move():
+        try:
+            rail.move_to(40.0)
+        except Exception as e:
+            caught.append(e)
+
+    t = threading.Thread(target=move)
+    t.start()
+    end = time.monotonic() + 2
+    while sim.x < 10.0 and time.monotonic() < end:
+        time.sleep(0.01)
+    rail.close()
+    t.join(timeout=2.0)  # far below the 30 s move timeout and the 5 s reply timeout
+    assert not t.is_alive() and len(caught) == 1 and isinstance(caught[0], RailError)
+    assert "closed" in str(caught[0])

@@ -511,6 +511,13 @@ class GrblRail(Rail):
 
     def close(self) -> None:
         self._running = False
+        if self._ser is not None and self._dead is None:
+            # Wake a move or command waiting in another thread (the pipeline closes the source
+            # to unblock capture()): it fails at once instead of after its timeout.
+            self._dead = "rail closed"
+            self._replies.put(("dead", self._dead))
+            self._status_event.set()
+            self._banner_event.set()
         ser, self._ser = self._ser, None
         if self._reader is not None:
             self._reader.join(timeout=1.0)
