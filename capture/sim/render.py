@@ -140,14 +140,13 @@ def _coverage_mask(G: np.ndarray, plane: TexturedPlane, box) -> np.ndarray:
 
 def render_pinhole(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int,
                    planes: list[TexturedPlane], supersample: int = 2,
-                   backdrop: bool = False, downsample: bool = True):
+                   backdrop: bool = False):
     """Render planes through a distortion-free camera.
 
     backdrop: planes[0] lies behind every other plane (the sim's background): it is painted
         first without a depth test, which saves a full-image z-buffer pass.
     Returns (colour (H, W, 3) uint8 premultiplied by coverage, coverage (H, W) uint8, 255 = fully
-    covered); composite a background with weight ``1 − coverage/255``. With downsample=False
-    both stay at the supersampled size (s·H, s·W).
+    covered); composite a background with weight ``1 − coverage/255``.
     """
     s = int(supersample)
     Ks = supersample_matrix(s) @ K
@@ -184,7 +183,7 @@ def render_pinhole(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, heig
         cv2.copyTo(warped, win, colour[y0:y1, x0:x1])
         covered[y0:y1, x0:x1] |= win
     covered *= 255
-    if s > 1 and downsample:
+    if s > 1:
         # box filter (exact for an integer factor); uint8 rounds each output to ±0.5 level
         colour = cv2.resize(colour, (width, height), interpolation=cv2.INTER_AREA)
         covered = cv2.resize(covered, (width, height), interpolation=cv2.INTER_AREA)
@@ -243,16 +242,13 @@ def _undistort_grid(camera: SimCamera, step: int = 4) -> np.ndarray:
     return fine.astype(np.float64) + np.stack(np.meshgrid(np.arange(W), np.arange(H)), axis=-1)
 
 
-def _distortion_map(camera: SimCamera, supersample: int = 1, max_grow: float = 1.6):
-    """Cached (mapx, mapy (H, W) float32 coords in the ``supersample``× box-filtered canvas,
-    canvas K, canvas (w, h) at output scale).
+def _distortion_map(camera: SimCamera, max_grow: float = 1.6):
+    """Cached (mapx, mapy (H, W) float32 canvas coords, canvas K, canvas (w, h)).
 
     The canvas is the pinhole image that the distorted image samples from: it spans every
     undistorted position the distorted pixels need (grown by at most ``max_grow`` per axis).
     """
-    s = int(supersample)
-    key = (camera.K.tobytes() + camera.dist.tobytes()
-           + bytes(f"{camera.width}x{camera.height}/{s}", "ascii"))
+    key = camera.K.tobytes() + camera.dist.tobytes() + bytes(f"{camera.width}x{camera.height}", "ascii")
     hit = _MAP_CACHE.get(key)
     if hit is not None:
         return hit
@@ -266,11 +262,8 @@ def _distortion_map(camera: SimCamera, supersample: int = 1, max_grow: float = 1
     Kc[0, 2] -= lo[0]
     Kc[1, 2] -= lo[1]
     size = (int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1)
-    # canvas pixel u is supersampled pixel s·u + (s−1)/2; cv2.blur's s×s box at index x
-    # covers x − s//2 … x − s//2 + s − 1, i.e. it is centred at x + c with c as below
-    c = (s - 1) / 2.0 - s // 2
-    mapx = (s * (und[..., 0] - lo[0]) + (s - 1) / 2.0 - c).astype(np.float32)
-    mapy = (s * (und[..., 1] - lo[1]) + (s - 1) / 2.0 - c).astype(np.float32)
+    mapx = (und[..., 0] - lo[0]).astype(np.float32)
+    mapy = (und[..., 1] - lo[1]).astype(np.float32)
     if len(_MAP_CACHE) >= _MAP_CACHE_MAX:
         _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
     _MAP_CACHE[key] = (mapx, mapy, Kc, size)
@@ -285,16 +278,8 @@ def render_view(camera: SimCamera, planes: list[TexturedPlane], supersample: int
     backdrop: planes[0] is behind every other plane (see render_pinhole).
     """
     if camera.has_distortion:
-        s = int(supersample)
-        mapx, mapy, Kc, (cw, ch) = _distortion_map(camera, s)
-        col, cov = render_pinhole(Kc, camera.R, camera.t, cw, ch, planes, s, backdrop,
-                                  downsample=False)
-        if s > 1:
-            # Box-prefilter at the supersampled size and sample it there directly (the map
-            # is in supersampled coordinates): one resampling of the fine image instead of a
-            # downsample followed by a bilinear remap, which blurs about twice as much.
-            col = cv2.blur(col, (s, s))
-            cov = cv2.blur(cov, (s, s))
+        mapx, mapy, Kc, (cw, ch) = _distortion_map(camera)
+        col, cov = render_pinhole(Kc, camera.R, camera.t, cw, ch, planes, supersample, backdrop)
         col = cv2.remap(col, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         cov = cv2.remap(cov, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     else:
