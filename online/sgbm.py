@@ -1,0 +1,56 @@
+"""The classical peer: OpenCV StereoSGBM with the center view as reference.
+
+OpenCV's matcher takes the *left* image of a pair as reference and finds d with
+left(x) = right(x − d): that is our center–right pair with center as "left".
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def fill_invalid(disp: np.ndarray) -> np.ndarray:
+    """Replace invalid (≤ 0 or non-finite) pixels by the smaller of the nearest valid values to
+    their left and right along the row (a background fill, as the KITTI devkit does for sparse
+    methods), 0 where a row has no valid pixel."""
+    d = disp.astype(np.float32).copy()
+    bad = ~np.isfinite(d) | (d <= 0)
+    if not bad.any():
+        return d
+    h, w = d.shape
+    idx = np.where(~bad, np.arange(w)[None, :], 0)
+    np.maximum.accumulate(idx, axis=1, out=idx)
+    left = d[np.arange(h)[:, None], idx]
+    left[(idx == 0) & bad[:, :1]] = np.inf
+    ridx = np.where(~bad, np.arange(w)[None, :], w - 1)
+    ridx = np.minimum.accumulate(ridx[:, ::-1], axis=1)[:, ::-1]
+    right = d[np.arange(h)[:, None], ridx]
+    right[(ridx == w - 1) & bad[:, -1:]] = np.inf
+    fill = np.minimum(left, right)
+    fill[~np.isfinite(fill)] = 0.0
+    d[bad] = fill[bad]
+    return d
+
+
+def sgbm_disparity(center_rgb: np.ndarray, right_rgb: np.ndarray, max_disp: int,
+                   block: int = 5, fill: bool = True) -> np.ndarray:
+    """(H, W) float32 disparity px of the center view (I_c(u) ≈ I_r(u − D)), from (H, W, 3)
+    uint8 RGB images. max_disp is rounded up to a multiple of 16; invalid pixels are
+    background-filled (``fill``) or 0."""
+    if center_rgb.shape != right_rgb.shape or center_rgb.ndim != 3:
+        raise ValueError(f"expected two (H, W, 3) images of one shape, got {center_rgb.shape} "
+                         f"and {right_rgb.shape}")
+    n = max(16, int(np.ceil(max_disp / 16.0)) * 16)
+    # P1/P2: OpenCV's documented recommendation 8·cn·block² and 32·cn·block²
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=0, numDisparities=n, blockSize=block,
+        P1=8 * 3 * block * block, P2=32 * 3 * block * block,
+        disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+        preFilterCap=63, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
+    raw = matcher.compute(cv2.cvtColor(center_rgb, cv2.COLOR_RGB2BGR),
+                          cv2.cvtColor(right_rgb, cv2.COLOR_RGB2BGR))
+    disp = raw.astype(np.float32) / 16.0  # fixed point, 4 fractional bits
+    disp[raw < 0] = 0.0
+    return fill_invalid(disp) if fill else disp

@@ -1,0 +1,231 @@
+"""Self-supervised training of the multiscopic network: one object owns net, optimizer, step.
+
+Used offline by ``rigd train`` and online by the daemon's fine-tuning loop. Device-agnostic:
+CUDA if available (with mixed precision), else CPU (optionally bf16 autocast, which oneDNN runs
+on AMX). Under ``torchrun`` (WORLD_SIZE > 1) the network is wrapped in
+DistributedDataParallel; the process group must be initialised first (see
+:func:`init_distributed`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import os
+from dataclasses import asdict, dataclass, field, fields
+
+import torch
+from torch import Tensor, nn
+
+from online.multiscopic import LossConfig, loss_views, multiscopic_loss
+from online.network import MultiscopicNet, get_preset, match_many, with_max_disp
+from rig.errors import ConfigError
+
+
+@dataclass
+class TrainConfig:
+    """Training hyper-parameters (the paper's: Adam 1e-4, β 0.9/0.999, batch 4, 256×512)."""
+
+    preset: str = "small"
+    max_disp: int | None = None  # override the preset's max disparity (same weight shapes)
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    batch: int = 4
+    crop: tuple[int, int] = (256, 512)  # (H, W), the same window in every view
+    loss: LossConfig = field(default_factory=LossConfig)
+    amp: bool = True  # CUDA only: bf16 autocast where supported, else fp16 with a GradScaler
+    cpu_bf16: bool = True  # CPU only: bf16 autocast of the convolutions (regression stays fp32)
+    grad_clip: float | None = 10.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.loss, dict):
+            self.loss = LossConfig(**self.loss)
+        self.betas = tuple(self.betas)
+        self.crop = tuple(self.crop)
+        get_preset(self.preset)
+        if self.lr <= 0 or self.batch < 1:
+            raise ConfigError(f"train config: expected lr > 0 and batch ≥ 1, got lr {self.lr}, "
+                              f"batch {self.batch}")
+        if len(self.crop) != 2 or min(self.crop) < 16:
+            raise ConfigError(f"train crop: expected (H, W) ≥ 16 px, got {self.crop}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    def net_preset(self):
+        p = get_preset(self.preset)
+        return with_max_disp(p, self.max_disp) if self.max_disp else p
+
+
+def resolve_device(device: torch.device | str | None) -> torch.device:
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def world_size() -> int:
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def init_distributed() -> tuple[int, int]:
+    """Initialise torch.distributed from torchrun's environment if WORLD_SIZE > 1.
+    Returns (rank, world size); (0, 1) without torchrun, touching nothing."""
+    import torch.distributed as dist
+
+    if world_size() <= 1:
+        return 0, 1
+    if not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend)
+        if torch.cuda.is_available():
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    return dist.get_rank(), dist.get_world_size()
+
+
+def _distributed() -> bool:
+    import torch.distributed as dist
+
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+class Trainer:
+    """Network + Adam + step counter. ``step(batch)`` is one optimizer step."""
+
+    def __init__(self, cfg: TrainConfig, net: MultiscopicNet | None = None,
+                 device: torch.device | str | None = None):
+        self.cfg = cfg
+        self.device = resolve_device(device)
+        self.net = (net if net is not None else MultiscopicNet(cfg.net_preset())).to(self.device)
+        self.model: nn.Module = self.net
+        if _distributed():
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            ids = [self.device.index or 0] if self.device.type == "cuda" else None
+            self.model = DDP(self.net, device_ids=ids)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, betas=cfg.betas)
+        cuda = self.device.type == "cuda"
+        self._amp_dtype = None
+        if cuda and cfg.amp:
+            self._amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        elif self.device.type == "cpu" and cfg.cpu_bf16:
+            self._amp_dtype = torch.bfloat16
+        # fp16 needs loss scaling; bf16 has float32's range and does not
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self._amp_dtype == torch.float16)
+        self.step_count = 0
+        self.skipped_steps = 0
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _autocast(self):
+        if self._amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self._amp_dtype)
+
+    def _to_device(self, batch: dict) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        if "images" not in batch:
+            raise ValueError(f"batch: expected keys 'images' and 'scales', got {sorted(batch)}")
+        # contiguous: a batch stacked from HWC-permuted images is channels_last, which sent the
+        # 2D convs down a path 10× slower on CPU
+        images = {v: t.to(self.device, non_blocking=True).float().contiguous()
+                  for v, t in batch["images"].items()}
+        scales = {v: torch.as_tensor(s).to(self.device).float()
+                  for v, s in batch.get("scales", {}).items()}
+        return images, scales
+
+    def _outputs(self, images: dict[str, Tensor], views) -> dict[str, tuple[Tensor, Tensor]]:
+        with self._autocast():
+            return match_many(self.model, images["center"], {v: images[v] for v in views})
+
+    def _loss_terms(self, batch: dict) -> dict[str, Tensor]:
+        images, scales = self._to_device(batch)
+        sides = [v for v in images if v != "center"]
+        views = loss_views(sides, self.cfg.loss.mode)
+        outputs = self._outputs(images, views)
+        return multiscopic_loss(images, outputs, scales, self.cfg.loss)
+
+    def _all_agree_finite(self, ok: bool) -> bool:
+        """Under DDP every rank must take the same branch (or the all-reduce hangs)."""
+        if not _distributed():
+            return ok
+        import torch.distributed as dist
+
+        flag = torch.tensor([0.0 if ok else 1.0], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return flag.item() == 0.0
+
+    # -- public ----------------------------------------------------------------------------
+
+    def step(self, batch: dict) -> dict[str, float]:
+        """One optimizer step on ``batch`` = {"images": {view: (B, 3, H, W)}, "scales":
+        {view: (B,)}}. Returns the loss terms as floats and "skipped" (1.0 if the loss or
+        the gradients were non-finite: no update, ``skipped_steps`` += 1)."""
+        self.net.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        terms = self._loss_terms(batch)
+        total = terms["total"]
+        result = {k: float(v.detach()) for k, v in terms.items()}
+        finite = self._all_agree_finite(bool(torch.isfinite(total)))
+        if finite:
+            self.scaler.scale(total).backward()
+            self.scaler.unscale_(self.optimizer)
+            clip = self.cfg.grad_clip if self.cfg.grad_clip else math.inf
+            norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), clip)
+            finite = self._all_agree_finite(bool(torch.isfinite(norm)))
+        if not finite:
+            self.optimizer.zero_grad(set_to_none=True)
+            if self.scaler.is_enabled():
+                self.scaler.update()
+            self.skipped_steps += 1
+            result["skipped"] = 1.0
+            return result
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.step_count += 1
+        result["skipped"] = 0.0
+        return result
+
+    @torch.no_grad()
+    def predict(self, images: dict[str, Tensor]) -> dict[str, tuple[Tensor, Tensor]]:
+        """Eval mode, no grad: side view → (disparity px, log σ), each (B, 1, H, W), for every
+        side view in ``images`` (any H, W: padded and cropped back)."""
+        self.net.eval()
+        imgs = {v: t.to(self.device).float().contiguous() for v, t in images.items()}
+        views = [v for v in imgs if v != "center"]
+        with self._autocast():
+            out = match_many(self.net, imgs["center"], {v: imgs[v] for v in views})
+        return {v: (d.float(), s.float()) for v, (d, s) in out.items()}
+
+    @torch.no_grad()
+    def evaluate_loss(self, batch: dict) -> float:
+        """The self-supervised total loss of ``batch`` with the current weights (eval mode, no
+        step): what the daemon's collapse guard watches."""
+        self.net.eval()
+        return float(self._loss_terms(batch)["total"])
+
+    def state_dict(self) -> dict:
+        sd = {
+            "model": self.net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step_count,
+            "skipped_steps": self.skipped_steps,
+        }
+        if self.scaler.is_enabled():
+            sd["scaler"] = self.scaler.state_dict()
+        return sd
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.net.load_state_dict(sd["model"])
+        if "optimizer" in sd:
+            # deep copy: Optimizer.load_state_dict keeps same-device tensors as they are, so
+            # two live trainers would otherwise share (and doubly update) Adam's moments
+            self.optimizer.load_state_dict(copy.deepcopy(sd["optimizer"]))
+        self.step_count = int(sd.get("step", 0))
+        self.skipped_steps = int(sd.get("skipped_steps", 0))
+        if "scaler" in sd and self.scaler.is_enabled():
+            self.scaler.load_state_dict(sd["scaler"])
