@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import abc
 from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from rig.errors import DeviceError
 
 
 @dataclass
@@ -108,10 +111,6 @@ class Camera(abc.ABC):
 
     def read(self, timeout_s: float, not_before_ns: int | None = None, skip: int = 0) -> Frame:
         """Block until a frame as in :meth:`request` arrives; DeviceError after ``timeout_s``."""
-        from concurrent.futures import TimeoutError as FutureTimeout
-
-        from rig.errors import DeviceError
-
         fut = self.request(not_before_ns=not_before_ns, skip=skip)
         try:
             return fut.result(timeout=timeout_s)

@@ -4,6 +4,7 @@ GRBL pty simulator and a fake pyusb backend — and on this machine, which has n
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 
@@ -125,3 +126,73 @@ def test_rail_home_on_a_tic_through_run(capsys):
         rail_cmd.run(argparse.Namespace(action="unlock", mm=None, rig=None, port=None,
                                         backend="tic", serial_number="7"),
                      backend=FakeUsbBackend([tic]), poll_s=0.01)
+
+
+class FakeV4L2Driver:
+    """Answers the V4L2 enumeration ioctls at the byte offsets of linux/videodev2.h (written out
+    here independently of capture.discovery's struct formats, so a layout slip shows up)."""
+
+    SIZES = {"MJPG": [(1280, 720), (1920, 1080), (640, 480)], "YUYV": [(640, 480)]}
+    RATES = {"MJPG": [(1, 30), (1, 15)], "YUYV": [(1, 30)]}
+    FORMATS = [("MJPG", b"Motion-JPEG"), ("YUYV", b"YUYV 4:2:2")]
+
+    def __init__(self, capture: bool = True):
+        self.capture = capture
+
+    @staticmethod
+    def code(fourcc: str) -> int:
+        return int.from_bytes(fourcc.encode(), "little")
+
+    def __call__(self, fd, request, buf, mutate=True):
+        import struct as S
+
+        def name_of(code):
+            return code.to_bytes(4, "little").decode()
+
+        if request == 0x80685600:  # VIDIOC_QUERYCAP, 104 bytes
+            assert len(buf) == 104
+            S.pack_into("<II", buf, 84, 0x84A00001, 0x04200001 if self.capture else 0x04A00000)
+            return 0
+        if request == 0xC0405602:  # VIDIOC_ENUM_FMT, 64 bytes
+            assert len(buf) == 64
+            index, typ = S.unpack_from("<II", buf, 0)
+            if typ != 1 or index >= len(self.FORMATS):
+                raise OSError(errno.EINVAL, "Invalid argument")
+            fcc, desc = self.FORMATS[index]
+            buf[12:44] = desc.ljust(32, b"\0")
+            S.pack_into("<I", buf, 44, self.code(fcc))
+            return 0
+        if request == 0xC02C564A:  # VIDIOC_ENUM_FRAMESIZES, 44 bytes
+            assert len(buf) == 44
+            index, pix = S.unpack_from("<II", buf, 0)
+            sizes = self.SIZES[name_of(pix)]
+            if index >= len(sizes):
+                raise OSError(errno.EINVAL, "Invalid argument")
+            S.pack_into("<III", buf, 8, 1, *sizes[index])
+            return 0
+        if request == 0xC034564B:  # VIDIOC_ENUM_FRAMEINTERVALS, 52 bytes
+            assert len(buf) == 52
+            index, pix, w, h = S.unpack_from("<IIII", buf, 0)
+            rates = self.RATES[name_of(pix)]
+            if index >= len(rates):
+                raise OSError(errno.EINVAL, "Invalid argument")
+            S.pack_into("<III", buf, 16, 1, *rates[index])
+            return 0
+        raise OSError(errno.ENOTTY, "Inappropriate ioctl for device")
+
+
+def test_query_formats_decodes_the_kernel_structs(tmp_path, monkeypatch):
+    import capture.discovery as disc
+
+    node = tmp_path / "video0"
+    node.write_bytes(b"")
+    monkeypatch.setattr(disc.fcntl, "ioctl", FakeV4L2Driver())
+    is_capture, formats = query_formats(str(node))
+    assert is_capture
+    assert [(f.fourcc, f.description) for f in formats] == [("MJPG", "Motion-JPEG"), ("YUYV", "YUYV 4:2:2")]
+    assert formats[0].sizes[0] == (1920, 1080, [30.0, 15.0])  # largest first
+    assert [s[:2] for s in formats[0].sizes] == [(1920, 1080), (1280, 720), (640, 480)]
+    line = devices_cmd._format_line(formats[0])
+    assert line.startswith("MJPG (Motion-JPEG): 1920x1080@30/15, 1280x720@30/15")
+    monkeypatch.setattr(disc.fcntl, "ioctl", FakeV4L2Driver(capture=False))
+    assert query_formats(str(node)) == (False, [])  # the metadata node of a UVC camera

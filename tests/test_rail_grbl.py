@@ -224,3 +224,13 @@ def test_close_from_another_thread_unblocks_a_move(sim):
     t.join(timeout=2.0)  # far below the 30 s move timeout and the 5 s reply timeout
     assert not t.is_alive() and len(caught) == 1 and isinstance(caught[0], RailError)
     assert "closed" in str(caught[0])
+
+
+def test_controller_settings_that_disagree_with_the_config_are_named(caplog):
+    import logging
+
+    with GrblSim(steps_per_mm=100.0, max_travel=200.0) as sim:
+        with caplog.at_level(logging.WARNING), rail_for(sim) as rail:
+            assert rail.settings[100] == 100.0
+    assert "$100=100 steps/mm but rail.steps_per_mm is 80" in caplog.text
+    assert "exceeds the controller travel $130=200" in caplog.text
