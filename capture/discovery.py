@@ -59,6 +59,7 @@ class CameraInfo:
     name: str = ""
     by_id: list[str] = field(default_factory=list)
     by_path: list[str] = field(default_factory=list)
+    rigd: list[str] = field(default_factory=list)  # /dev/rigd/* links of systemd/99-rigd.rules
     is_capture: bool | None = None  # None: could not ask (permissions, not a V4L2 node)
     formats: list[FormatInfo] = field(default_factory=list)
     note: str = ""
@@ -68,6 +69,7 @@ class CameraInfo:
 class SerialInfo:
     device: str
     by_id: list[str] = field(default_factory=list)
+    rigd: list[str] = field(default_factory=list)
     description: str = ""
     hwid: str = ""
 
@@ -159,6 +161,7 @@ def list_cameras(dev_root: str = "/dev", sys_root: str = "/sys", probe: bool = T
             pass
         info.by_id = _links_to(dev / "v4l" / "by-id", node)
         info.by_path = _links_to(dev / "v4l" / "by-path", node)
+        info.rigd = _links_to(dev / "rigd", node)
         if probe:
             try:
                 info.is_capture, info.formats = query_formats(str(node))
@@ -178,9 +181,12 @@ def list_serial_ports(dev_root: str = "/dev") -> list[SerialInfo]:
     from serial.tools import list_ports
 
     by_id = Path(dev_root) / "serial" / "by-id"
+    rigd = Path(dev_root) / "rigd"
     out = []
     for p in sorted(list_ports.comports(), key=lambda p: p.device):
-        out.append(SerialInfo(p.device, _links_to(by_id, Path(p.device)), p.description or "", p.hwid or ""))
+        dev = Path(p.device)
+        out.append(SerialInfo(p.device, _links_to(by_id, dev), _links_to(rigd, dev),
+                              p.description or "", p.hwid or ""))
     return out
 
 

@@ -30,6 +30,8 @@ def fake_tree(tmp_path):
         (d / "name").write_text(name + "\n")
     os.symlink("../../video0", dev / "v4l" / "by-id" / "usb-HD_USB_Camera_SN0001-video-index0")
     os.symlink("../../video1", dev / "v4l" / "by-id" / "usb-HD_USB_Camera_SN0001-video-index1")
+    (dev / "rigd").mkdir()
+    os.symlink("../video0", dev / "rigd" / "cam-left")
     return str(dev), str(sys)
 
 
@@ -56,6 +58,7 @@ def test_devices_render_with_everything_and_with_nothing(tmp_path):
                                 usb_backend=FakeUsbBackend([FakeTic(serial="42")]))
     text = devices_cmd.render(found)
     assert "by-id: " + dev + "/v4l/by-id/usb-HD_USB_Camera_SN0001-video-index0" in text
+    assert f"udev (systemd/99-rigd.rules): {dev}/rigd/cam-left" in text
     assert "Tic T834  serial 42" in text and "rail.serial_number" in text
     empty = devices_cmd.render({"cameras": [], "serial_ports": [], "tics": [], "tic_note": ""})
     assert "none found (no /dev/video* nodes)" in empty and "ttyUSB" in empty and "vendor 1ffb" in empty

@@ -48,6 +48,8 @@ def render(found: dict) -> str:
             lines.append(f"  {c.device}  {c.name}  (metadata node, not a camera stream: skip)")
             continue
         lines.append(f"  {c.device}  {c.name or '(no name)'}")
+        for link in c.rigd:
+            lines.append(f"    udev (systemd/99-rigd.rules): {link}")
         for link in c.by_id:
             lines.append(f"    by-id: {link}   <- use this as cameras.<view>.source")
         if not c.by_id:
@@ -64,8 +66,8 @@ def render(found: dict) -> str:
     for p in ports:
         desc = "" if p.description in ("", "n/a") else f"  {p.description}"
         lines.append(f"  {p.device}{desc}" + ("  (built-in UART)" if p.hwid in ("", "n/a") else f"  [{p.hwid}]"))
-        for link in p.by_id:
-            lines.append(f"    by-id: {link}   <- use this as rail.port")
+        for link in p.rigd + p.by_id:
+            lines.append(f"    {link}   <- use this as rail.port")
     lines.append("Tic controllers (USB):")
     if found["tic_note"]:
         lines.append(f"  {found['tic_note']}")
