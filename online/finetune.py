@@ -238,6 +238,7 @@ class FinetuneLoop:
         self.eval_set: Batch | None = None
         self.start_metrics: dict[str, float] | None = None
         self.end_metrics: dict[str, float] | None = None
+        self.eval_time_s = 0.0  # how long scoring the fixed evaluation set took at the start
         self.start_step = trainer.step_count
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -370,7 +371,9 @@ class FinetuneLoop:
         if scenes is None or scenes.gt_disparity is None:
             return
         self.eval_set = scenes
+        t0 = time.monotonic()
         self.start_metrics = self.evaluate(self.eval_set)
+        self.eval_time_s = time.monotonic() - t0
         if self.start_metrics:
             log.info("start: EPE %.3f px, Bad-2 %.2f %% on %d fixed scene(s)",
                      self.start_metrics["epe"], self.start_metrics["bad2"], self.eval_set.size)

@@ -188,6 +188,7 @@ class Daemon:
         self.started_from = ""
         self.result: dict[str, object] = {}
         self.stop_reason = ""
+        self._opened: RigSource | None = None
 
     # -- construction --------------------------------------------------------------------------
     def _build_source(self) -> RigSource:
@@ -230,6 +231,7 @@ class Daemon:
         torch.set_num_threads(fc.torch_threads)
         source = self._build_source()
         source.open()
+        self._opened = source
         rectifier = None if self.opts.data_dir else make_rectifier(self.cfg, source)
         first = self._first_scene(source, rectifier)
         if not first.rectified:
@@ -278,7 +280,11 @@ class Daemon:
     def run(self, stop: threading.Event) -> int:
         t0 = time.monotonic()
         self.notifier.status("starting")
-        self._setup()
+        try:
+            self._setup()
+        except BaseException:
+            self._abort_setup()
+            raise
         self.pipeline.start(open_source=False)
         self.loop.start()
         self.notifier.ready(self._status_line())
@@ -314,24 +320,47 @@ class Daemon:
                     next_log = now + self.opts.log_every_s
         return self.shutdown()
 
+    def _abort_setup(self) -> None:
+        """Release what a failed start-up opened (the rig, a served viewer)."""
+        if self.stream is not None:
+            self.stream.close(timeout_s=1.0)
+        src = self.pipeline.source if self.pipeline is not None else self._opened
+        if src is not None:
+            try:
+                src.close()
+            except Exception as e:
+                log.debug("closing the source after a failed start: %s", e)
+        self.notifier.close()
+
     def shutdown(self) -> int:
-        """Stop everything in order within ``stop_timeout_s``; returns the exit status."""
+        """Stop everything in order; returns the exit status. After a signal the whole stop
+        takes at most ``stop_timeout_s`` (the end-of-run evaluation is skipped when it would
+        not fit); after a natural end (--steps, --duration) the bound is looser (120 s)."""
         t0 = time.monotonic()
-        bound = self.opts.stop_timeout_s
+        signalled = self.stop_reason == "signal"
+        bound = self.opts.stop_timeout_s if signalled else max(self.opts.stop_timeout_s, 120.0)
         guard = threading.Timer(bound - 0.5, _hard_exit, args=(bound,))
         guard.daemon = True
         guard.start()
         log.info("stopping (%s)", self.stop_reason)
         self.notifier.stopping(f"stopping: {self.stop_reason}")
+
+        def left() -> float:
+            return bound - (time.monotonic() - t0)
+
         try:
             self.pipeline.stop(timeout_s=min(2.0, bound / 4))
-            ok = self.loop.stop(timeout_s=max(1.0, bound - 3.0 - (time.monotonic() - t0)))
-            left = bound - (time.monotonic() - t0)
-            if self.loop.failed is None and ok and left > 4.0:
+            ok = self.loop.stop(timeout_s=max(1.0, left() - 2.5))
+            # the start evaluation timed the same work; 1.5× for a busier machine
+            fits = 1.5 * self.loop.eval_time_s + 2.0 < left()
+            if self.loop.failed is None and ok and (fits or not signalled):
                 self.result = self.loop.finish_summary()
             else:
+                if ok and signalled and self.loop.start_metrics:
+                    log.info("end-of-run evaluation skipped: it would not fit the %.0f s stop bound",
+                             bound)
                 self.result = self.loop.summary()
-            self.stream.close(timeout_s=max(0.5, min(2.0, bound - 1.0 - (time.monotonic() - t0))))
+            self.stream.close(timeout_s=max(0.5, min(2.0, left() - 1.0)))
         finally:
             guard.cancel()
             self.notifier.close()

@@ -168,3 +168,51 @@ def test_sd_notify_abstract_socket_and_watchdog_interval():
     # nobody listens any more: a failed send is counted, never raised
     assert not n.status("x") and n.errors == 1
     assert not Notifier.from_env({}).ready()
+
+
+def test_pipeline_rectifies_raw_scenes_and_resizes_to_the_buffer():
+    """raw → rectifier (here: marks rectified, 2× the buffer size) → resized into the buffer,
+    with ground truth disparity and focal length scaled by the same factor."""
+    from dataclasses import replace
+
+    from capture.ringbuffer import RingBuffer
+
+    class Raw(RigSource):
+        n = 0
+
+        def open(self): pass
+
+        def close(self): pass
+
+        def capture(self):
+            self.n += 1
+            time.sleep(0.002)
+            mv = make_multiview(48, 64, seed=self.n, seq=self.n)
+            return replace(mv, rectified=False)
+
+    def rectify(mv):
+        return replace(mv, rectified=True, focal_px=200.0)
+
+    buf = RingBuffer(4, ("left", "center", "right"), 24, 32, with_gt=True, min_change=0)
+    seen = []
+    p = Pipeline(Raw(), rectifier=rectify, buffer=buf, max_scenes=10,
+                 on_scene=lambda mv, accepted: seen.append(mv))
+    p.start()
+    assert p.finished.wait(10)
+    assert p.stop() == []
+    assert p.stats()["rectify_errors"] == 0 and len(seen) >= 5
+    mv = seen[-1]
+    assert mv.size == (24, 32) and mv.rectified and mv.focal_px == 100.0
+    raw = make_multiview(48, 64, seed=mv.seq, seq=mv.seq)
+    assert abs(float(mv.gt_disparity.mean()) - 0.5 * float(raw.gt_disparity.mean())) < 1.0
+    assert buf.newest_meta()["focal_px"] == 100.0
+
+    # without a rectifier, raw scenes never reach the buffer (training needs rectified views)
+    buf2 = RingBuffer(4, ("left", "center", "right"), 24, 32, min_change=0)
+    p2 = Pipeline(Raw(), buffer=buf2, max_scenes=3)
+    p2.start()
+    assert p2.finished.wait(10)
+    p2.stop()
+    st = p2.stats()
+    assert len(buf2) == 0 and st["rectify_errors"] >= 1
+    assert st["rectify_errors"] + st["dropped_before_rectify"] == 3

@@ -1,0 +1,149 @@
+"""The live loop on the sim rig: training steps/s, inference latency, grab → Rerun latency.
+
+Baseline in the same run: the same trainer stepping on buffer samples with nothing else running
+(no capture thread, no streaming, no inference for the viewer). The live run is the daemon itself
+(pipeline + fine-tuning thread + Rerun stream to an .rrd); the ratio live / isolated is what
+capture and streaming cost the trainer on this machine.
+
+End-to-end latency: ``time.monotonic_ns()`` at grab of the scene shown → the streaming thread's
+log call for it (includes the wait for the next show step, inference, colour maps, point cloud).
+
+    python -m benchmarks.bench_live_loop [--quick] [--rig FILE] [--duration S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import report, time_it
+
+QUICK_RIG = {"width": 256, "height": 128, "crop": [64, 128], "batch": 1, "focal_px": 200.0}
+
+
+def _rig(args):
+    from rig.config import load_rig
+
+    if args.rig:
+        return load_rig(args.rig)
+    cfg = load_rig(Path(__file__).resolve().parent.parent / "rig" / "examples" / "sim.yaml")
+    if args.quick:
+        q = QUICK_RIG
+        cfg.rectify.width, cfg.rectify.height = q["width"], q["height"]
+        cfg.finetune.crop, cfg.finetune.batch = q["crop"], q["batch"]
+        cfg.sim.focal_px = q["focal_px"]
+    return cfg
+
+
+def isolated(cfg, n_steps: int) -> dict[str, float]:
+    """Trainer alone: step time on buffer samples, and full-frame inference time."""
+    import torch
+
+    from capture.ringbuffer import RingBuffer
+    from capture.source import make_source
+    from online.finetune import predict_reference, to_tensors
+    from online.trainer import Trainer
+    from rig.daemon import trainer_config
+
+    torch.set_num_threads(cfg.finetune.torch_threads)
+    src = make_source(cfg)
+    src.open()
+    first = src.capture()
+    buf = RingBuffer(8, first.views, *first.size, with_gt=True, min_change=0)
+    buf.push(first)
+    for _ in range(7):
+        buf.push(src.capture())
+    trainer = Trainer(trainer_config(cfg))
+    rng = np.random.default_rng(0)
+    crop = tuple(cfg.finetune.crop)
+
+    def step():
+        trainer.step(to_tensors(buf.sample(cfg.finetune.batch, crop, rng)))
+
+    st = time_it(step, repeat=n_steps, warmup=2)
+    newest = buf.newest()
+    inf = time_it(lambda: predict_reference(trainer, newest), repeat=max(3, n_steps // 2), warmup=1)
+    return {"step_s": st["median_s"], "infer_s": inf["median_s"]}
+
+
+def live(cfg, duration_s: float) -> dict[str, float]:
+    """The daemon in-process for ``duration_s``, streaming to an .rrd in a temp folder."""
+    from online.stream import RerunStream, StreamConfig
+    from rig.daemon import Daemon, DaemonOptions
+    from rig.sdnotify import Notifier
+
+    latencies: list[float] = []
+    real = RerunStream._log_frame
+
+    def timed(self, f):
+        real(self, f)
+        if f.grab_ns is not None and f.images:
+            latencies.append((self.last_log_ns - f.grab_ns) / 1e9)
+
+    RerunStream._log_frame = timed
+    try:
+        with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmp:
+            cfg.finetune.checkpoint_dir = str(Path(tmp) / "ck")
+            opts = DaemonOptions(duration_s=duration_s,
+                                 stream=StreamConfig(sink="save", path=str(Path(tmp) / "b.rrd")))
+            d = Daemon(cfg, opts, notifier=Notifier(None))
+            t0 = time.monotonic()
+            d.run(threading.Event())
+            wall = time.monotonic() - t0
+    finally:
+        RerunStream._log_frame = real
+    r = d.result
+    times = list(d.loop.stats.step_times)
+    rate = d.loop.stats.steps_per_s if len(times) > 2 else r["steps_run"] / wall
+    return {
+        "steps": r["steps_run"],
+        "steps_per_s": rate,
+        "capture_fps": r["capture_out"] / duration_s,  # setup time not counted
+        "stream_frames": r["stream_logged"],
+        "stream_dropped": r["stream_dropped_queue"] + r["stream_dropped_offline"],
+        "e2e_median_s": statistics.median(latencies) if latencies else float("nan"),
+        "e2e_max_s": max(latencies) if latencies else float("nan"),
+        "n_latency": len(latencies),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small images, short run")
+    ap.add_argument("--rig", help="rig file (default: rig/examples/sim.yaml)")
+    ap.add_argument("--duration", type=float, help="live run length in s")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cfg = _rig(a)
+    n_steps = 5 if a.quick else 10
+    duration = a.duration or (20.0 if a.quick else 90.0)
+    iso = isolated(cfg, n_steps)
+    lv = live(cfg, duration)
+    size = f"{cfg.rectify.width}x{cfg.rectify.height}"
+    crop = f"{cfg.finetune.crop[1]}x{cfg.finetune.crop[0]}"
+    iso_rate = 1.0 / iso["step_s"]
+    rows = [
+        ["isolated trainer (baseline)", size, crop, cfg.finetune.batch, iso_rate, 1.0,
+         iso["infer_s"], "", ""],
+        ["live daemon (capture + stream)", size, crop, cfg.finetune.batch, lv["steps_per_s"],
+         lv["steps_per_s"] / iso_rate, "", lv["e2e_median_s"], lv["capture_fps"]],
+    ]
+    report(
+        "bench_live_loop",
+        ["run", "image", "crop", "batch", "steps/s", "ratio vs isolated", "inference s",
+         "grab→log median s", "capture fps"],
+        rows,
+        extra={"quick": a.quick, "duration_s": duration, "isolated": iso, "live": lv,
+               "torch_threads": cfg.finetune.torch_threads},
+    )
+
+
+if __name__ == "__main__":
+    main()
