@@ -68,6 +68,14 @@ class SimSource(RigSource):
             fps=s.fps,
             output=s.output,
             seed=s.seed,
+            min_depth_m=s.min_depth_m,
+            max_depth_m=s.max_depth_m,
+            n_surfaces=s.n_surfaces,
+            drift_m_per_s=s.drift_m_per_s,
+            relayout_every=s.relayout_every,
+            raw_width=s.raw_width,
+            raw_height=s.raw_height,
+            supersample=s.supersample,
         )
         self._rig_cls = SimRig
         self.rig = None

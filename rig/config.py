@@ -110,6 +110,14 @@ class SimRigConfig:
     fps: float = 10.0
     output: Literal["ideal", "raw"] = "ideal"
     seed: int = 0
+    min_depth_m: float = 0.5
+    max_depth_m: float = 8.0
+    n_surfaces: int = 6
+    drift_m_per_s: float = 0.05
+    relayout_every: int = 50  # a fresh random layout after this many captures (0 = never)
+    raw_width: int = 960
+    raw_height: int = 540
+    supersample: int = 2  # anti-aliasing factor per axis
 
 
 @dataclass
@@ -166,6 +174,14 @@ _CHECKS: dict[type, dict[str, tuple[typing.Callable[[Any], bool], str]]] = {
     },
     SimRigConfig: {
         "baseline_m": _POSITIVE,
+        "min_depth_m": _POSITIVE,
+        "max_depth_m": _POSITIVE,
+        "n_surfaces": _NONNEG,
+        "drift_m_per_s": _NONNEG,
+        "relayout_every": _NONNEG,
+        "raw_width": _POSITIVE,
+        "raw_height": _POSITIVE,
+        "supersample": (lambda v: 1 <= v <= 4, "an integer from 1 to 4"),
         "focal_px": _POSITIVE,
         "fps": _POSITIVE,
         "views": (
@@ -320,6 +336,10 @@ def _validate_rig(cfg: RigConfig, base: Path | None) -> None:
                 )
         if cfg.rail.backend == "grbl" and not cfg.rail.port:
             raise ConfigError("rail.port: the grbl backend needs a serial port or pyserial URL, got nothing")
+    if cfg.sim.min_depth_m >= cfg.sim.max_depth_m:
+        raise ConfigError(
+            f"sim.min_depth_m: expected less than sim.max_depth_m ({cfg.sim.max_depth_m}), got {cfg.sim.min_depth_m}"
+        )
     if cfg.calibration:
         p = Path(cfg.calibration)
         if not p.is_absolute() and base is not None:

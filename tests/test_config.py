@@ -100,3 +100,11 @@ def test_file_errors(tmp_path):
     top.write_text("- a\n- b\n")
     with pytest.raises(ConfigError, match="rig file: expected a mapping"):
         load_rig(top)
+
+
+def test_sim_section():
+    cfg = parse_rig({"sim": {"n_surfaces": 3, "output": "raw", "raw_width": 320, "raw_height": 240}})
+    assert cfg.sim.n_surfaces == 3 and cfg.sim.output == "raw"
+    assert "sim.min_depth_m: expected less than sim.max_depth_m" in _err({"sim": {"min_depth_m": 9.0}})
+    assert "sim.supersample: expected an integer from 1 to 4" in _err({"sim": {"supersample": 8}})
+    assert "sim.views" in _err({"sim": {"views": ["left", "right"]}})
