@@ -19,6 +19,8 @@ from rig.errors import DataError
 
 FORMAT = "rigd-checkpoint"
 VERSION = 1
+# the project's default weights (made by a separate training run; may be absent)
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "small.pt"
 
 
 def save_checkpoint(path, trainer, extra: dict | None = None) -> None:
@@ -129,4 +131,16 @@ def load_network(path, device: torch.device | str | None = None,
     return net.eval()
 
 
-__all__ = ["save_checkpoint", "load_checkpoint", "load_network", "read_checkpoint", "PRESETS"]
+def resolve_checkpoint(path=None, default: Path | None = None) -> Path:
+    """``path`` if given, else the default weights; neither → DataError saying what to do."""
+    if path:
+        return Path(path)
+    default = DEFAULT_WEIGHTS if default is None else default
+    if default.is_file():
+        return default
+    raise DataError(f"no --checkpoint given and no default weights at {default}; train some with "
+                    f"`rigd train --data DIR --out runs/train` and pass --checkpoint runs/train/last.pt")
+
+
+__all__ = ["save_checkpoint", "load_checkpoint", "load_network", "read_checkpoint", "resolve_checkpoint",
+           "DEFAULT_WEIGHTS", "PRESETS"]

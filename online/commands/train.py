@@ -1,0 +1,132 @@
+"""``rigd train``: offline self-supervised training on recorded scenes.
+
+Single process by default; under ``torchrun --nproc_per_node N -m rig.cli train ...``
+(WORLD_SIZE > 1) every rank trains on its DistributedSampler share through
+DistributedDataParallel and rank 0 prints and writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader, DistributedSampler
+
+from online.checkpoint import load_checkpoint, save_checkpoint
+from online.commands import add_device_arg, apply_threads
+from online.data import SceneDataset, collate
+from online.multiscopic import MODES, LossConfig
+from online.network import PRESETS
+from online.trainer import TrainConfig, Trainer, init_distributed
+from rig.errors import ConfigError, DataError
+
+log = logging.getLogger("rigd.train")
+MAX_CONSECUTIVE_SKIPS = 50
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train", help="self-supervised training on recorded scenes",
+        description="Train the multiscopic network on recorded scenes (no ground truth used).",
+    )
+    p.add_argument("--data", action="append", required=True, metavar="DIR",
+                   help="folder of scenes (ours or the paper's view0/1/2 layout); repeatable")
+    p.add_argument("--preset", default="small", choices=sorted(PRESETS))
+    p.add_argument("--max-disp", type=int, default=None, help="override the preset's max disparity")
+    p.add_argument("--steps", type=int, default=1000, help="optimizer steps in total")
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--crop", type=int, nargs=2, default=(256, 512), metavar=("H", "W"))
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--mode", default="full", choices=MODES, help="loss ablation row")
+    p.add_argument("--out", default="runs/train", help="folder for checkpoints (last.pt)")
+    p.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
+                   help="continue from CKPT (default OUT/last.pt): weights, optimizer, step")
+    p.add_argument("--checkpoint-every", type=int, default=200, metavar="STEPS")
+    p.add_argument("--log-every", type=int, default=10, metavar="STEPS")
+    p.add_argument("--workers", type=int, default=1, help="data loader processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-amp", action="store_true", help="no mixed precision (CUDA) / bf16 (CPU)")
+    add_device_arg(p)
+    p.set_defaults(func=run)
+
+
+def _loader(ds: SceneDataset, batch: int, workers: int, seed: int, rank: int, world: int):
+    sampler = DistributedSampler(ds, world, rank, shuffle=True, seed=seed) if world > 1 else None
+    g = torch.Generator().manual_seed(seed + rank)
+    return DataLoader(ds, batch_size=batch, shuffle=sampler is None, sampler=sampler,
+                      num_workers=workers, collate_fn=collate, drop_last=len(ds) >= batch * world,
+                      generator=g, persistent_workers=workers > 0), sampler
+
+
+def _progress(step: int, total: int, terms: dict, rate: float, eta_s: float) -> str:
+    t = " ".join(f"{k} {terms[k]:.4f}" for k in ("total", "photo", "unc", "mutual", "smooth"))
+    m, s = divmod(int(eta_s), 60)
+    return f"step {step}/{total}  {t}  {rate:.2f} samples/s  eta {m}m{s:02d}s"
+
+
+def run(args) -> int:
+    apply_threads(args)
+    if args.steps < 1 or args.batch < 1 or args.checkpoint_every < 1 or args.log_every < 1:
+        raise ConfigError("train: expected --steps, --batch, --checkpoint-every, --log-every ≥ 1, "
+                          f"got {args.steps}, {args.batch}, {args.checkpoint_every}, {args.log_every}")
+    rank, world = init_distributed()
+    torch.manual_seed(args.seed + rank)
+    device = args.device
+    if device is None and torch.cuda.is_available():
+        device = f"cuda:{torch.cuda.current_device()}"
+    cfg = TrainConfig(preset=args.preset, max_disp=args.max_disp, lr=args.lr, batch=args.batch,
+                      crop=tuple(args.crop), loss=LossConfig(mode=args.mode),
+                      amp=not args.no_amp, cpu_bf16=not args.no_amp)
+    ds = SceneDataset(args.data, crop=cfg.crop)
+    trainer = Trainer(cfg, device=device)
+    out = Path(args.out)
+    last = out / "last.pt"
+    if args.resume is not None:
+        path = Path(args.resume) if args.resume else last
+        load_checkpoint(path, trainer)
+        if rank == 0:
+            print(f"resumed {path} at step {trainer.step_count}", flush=True)
+    loader, sampler = _loader(ds, cfg.batch, args.workers, args.seed, rank, world)
+    if rank == 0:
+        print(f"training {cfg.preset} (max disp {trainer.net.preset.max_disp}) on {len(ds)} scenes, "
+              f"views {ds.views}, crop {cfg.crop}, batch {cfg.batch}×{world}, loss {args.mode}, "
+              f"device {trainer.device}", flush=True)
+    tty = sys.stdout.isatty()
+    epoch, t0, samples, start_step = 0, time.monotonic(), 0, trainer.step_count
+    terms: dict = {}
+    consecutive_skips = 0
+    while trainer.step_count < args.steps:
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        for batch in loader:
+            terms = trainer.step(batch)
+            consecutive_skips = consecutive_skips + 1 if terms["skipped"] else 0
+            if consecutive_skips >= MAX_CONSECUTIVE_SKIPS:
+                raise DataError(f"train: expected finite losses, got {consecutive_skips} non-finite "
+                                f"steps in a row; check the scenes in {args.data} (NaN pixels?) "
+                                f"or lower --lr")
+            samples += batch["images"]["center"].shape[0] * world
+            step = trainer.step_count
+            if rank == 0 and (step % args.log_every == 0 or step == args.steps):
+                dt = time.monotonic() - t0
+                rate = samples / dt if dt > 0 else 0.0
+                per_step = dt / max(1, step - start_step)
+                line = _progress(step, args.steps, terms, rate, per_step * (args.steps - step))
+                if trainer.skipped_steps:
+                    line += f"  skipped {trainer.skipped_steps}"
+                print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
+            if rank == 0 and step % args.checkpoint_every == 0 and not terms.get("skipped"):
+                save_checkpoint(last, trainer, extra={"epoch": epoch})
+            if trainer.step_count >= args.steps:
+                break
+        epoch += 1
+    if rank == 0:
+        save_checkpoint(last, trainer, extra={"epoch": epoch})
+        if tty:
+            print()
+        print(f"saved {last} at step {trainer.step_count} ({trainer.skipped_steps} skipped steps)",
+              flush=True)
+    return 0

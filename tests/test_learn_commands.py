@@ -1,0 +1,126 @@
+"""rigd train / eval / infer end to end on tiny recorded sim scenes, and their faults."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from capture.recorder import SceneWriter
+from online import checkpoint as ckpt_mod
+from online.metrics import disparity_metrics
+from online.sgbm import fill_invalid, sgbm_disparity
+from rig.cli import main
+
+torch.set_num_threads(1)
+sim = pytest.importorskip("capture.sim")
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scenes")
+    w = SceneWriter(root)
+    for seed in range(3):
+        cfg = sim.SimConfig(width=96, height=48, focal_px=84.0, seed=seed, supersample=1)
+        w.write(sim.SimRig(cfg).render())
+    return root
+
+
+TRAIN = ["--steps", "3", "--batch", "2", "--crop", "32", "64", "--max-disp", "16",
+         "--workers", "0", "--threads", "1", "--log-every", "1", "--checkpoint-every", "2"]
+
+
+@pytest.fixture(scope="module")
+def trained(scenes, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert main(["train", "--data", str(scenes), "--out", str(out), *TRAIN]) == 0
+    return out / "last.pt"
+
+
+def test_train_writes_a_checkpoint_and_resumes(trained, scenes, capsys):
+    payload = ckpt_mod.read_checkpoint(trained)
+    assert payload["trainer"]["step"] == 3 and payload["preset"] == "small"
+    assert payload["config"]["crop"] == (32, 64)
+    out = trained.parent
+    assert main(["train", "--data", str(scenes), "--out", str(out), "--resume", *TRAIN[:1],
+                 "5", *TRAIN[2:]]) == 0
+    text = capsys.readouterr().out
+    assert "resumed" in text and "step 5/5" in text and "samples/s" in text
+    assert ckpt_mod.read_checkpoint(out / "last.pt")["trainer"]["step"] == 5
+
+
+def test_train_refuses_another_presets_checkpoint(trained, scenes, tmp_path, capsys):
+    rc = main(["train", "--data", str(scenes), "--out", str(tmp_path), "--preset", "paper",
+               "--resume", str(trained), *TRAIN])
+    assert rc == 2
+    assert "expected network preset 'paper', found 'small'" in capsys.readouterr().err
+
+
+def test_train_without_scenes_is_a_one_line_error(tmp_path, capsys):
+    assert main(["train", "--data", str(tmp_path), *TRAIN]) == 2
+    err = capsys.readouterr().err
+    assert "expected recorded scenes" in err and err.count("\n") == 1
+
+
+def test_eval_checkpoint_and_sgbm_write_consistent_json(trained, scenes, tmp_path, capsys):
+    j1, j2 = tmp_path / "net.json", tmp_path / "sgbm.json"
+    assert main(["eval", "--data", str(scenes), "--checkpoint", str(trained), "--json", str(j1),
+                 "--threads", "1"]) == 0
+    assert main(["eval", "--data", str(scenes), "--method", "sgbm", "--max-disp", "16",
+                 "--json", str(j2)]) == 0
+    table = capsys.readouterr().out
+    assert "epe_occ" in table and "mean" in table
+    for j in (j1, j2):
+        res = json.loads(j.read_text())
+        assert len(res["scenes"]) == 3
+        epes = [s["epe"] for s in res["scenes"]]
+        assert res["mean"]["epe"] == pytest.approx(sum(epes) / 3)
+    # the classical peer does its job on sim scenes: most pixels within 2 px
+    assert json.loads(j2.read_text())["mean"]["bad2"] < 40.0
+
+
+def test_infer_any_size_writes_all_outputs(trained, tmp_path):
+    rig = sim.SimRig(sim.SimConfig(width=70, height=50, focal_px=60.0, seed=7, supersample=1))
+    mv = rig.render()
+    paths = {}
+    for v in ("center", "right", "left"):
+        paths[v] = tmp_path / f"{v}.png"
+        cv2.imwrite(str(paths[v]), cv2.cvtColor(mv.images[v], cv2.COLOR_RGB2BGR))
+    out = tmp_path / "out"
+    assert main(["infer", "--checkpoint", str(trained), str(paths["center"]), str(paths["right"]),
+                 str(paths["left"]), "-o", str(out), "--threads", "1"]) == 0
+    d16 = cv2.imread(str(out / "disparity.png"), cv2.IMREAD_UNCHANGED)
+    d = np.load(out / "disparity.npy")
+    assert d16.dtype == np.uint16 and d16.shape == (50, 70) == d.shape
+    assert np.abs(d16 / 256.0 - d).max() <= 1 / 512 + 1e-6
+    assert cv2.imread(str(out / "disparity_color.png")).shape == (50, 70, 3)
+    sigma = np.load(out / "uncertainty.npy")
+    assert sigma.shape == (50, 70) and (sigma > 0).all()
+    assert cv2.imread(str(out / "uncertainty.png"), cv2.IMREAD_UNCHANGED).shape == (50, 70)
+
+
+def test_infer_without_weights_says_how_to_get_them(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(ckpt_mod, "DEFAULT_WEIGHTS", tmp_path / "none.pt")
+    img = tmp_path / "c.png"
+    cv2.imwrite(str(img), np.zeros((20, 20, 3), np.uint8))
+    assert main(["infer", str(img), str(img), "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "no --checkpoint given" in err and "rigd train" in err and err.count("\n") == 1
+    assert main(["infer", "--checkpoint", "x.pt", str(tmp_path / "missing.png"), str(img),
+                 "-o", str(tmp_path / "o")]) == 2
+    assert "missing.png: expected a PNG/JPEG file, found missing" in capsys.readouterr().err
+
+
+def test_sgbm_recovers_a_known_shift_and_fills_holes():
+    rng = np.random.default_rng(0)
+    tex = cv2.resize(rng.integers(0, 255, (40, 90, 3), dtype=np.uint8), (180, 80),
+                     interpolation=cv2.INTER_LINEAR)
+    center, right = tex[:, 10:170], tex[:, 17:177]  # I_c(u) = T(u + 10) = I_r(u − 7)
+    d = sgbm_disparity(np.ascontiguousarray(center), np.ascontiguousarray(right), 16)
+    m = disparity_metrics(d[:, 24:], np.full((80, 136), 7.0, np.float32))
+    assert m["epe"] < 0.5 and m["bad1"] < 5.0
+    holes = np.array([[0.0, 3.0, 0.0, 0.0, 5.0, 0.0]], np.float32)
+    assert fill_invalid(holes).tolist() == [[3.0, 3.0, 3.0, 3.0, 5.0, 5.0]]
