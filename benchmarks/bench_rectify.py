@@ -3,9 +3,9 @@
 Rows (same run, same maps, same frames):
 - baseline: three bare ``cv2.remap`` calls with the stage's CV_16SC2 maps into preallocated
   buffers — the floor the stage cannot beat;
-- the stage: ``Rectifier(calib, reuse_buffers=True)(multiview)`` — checks, one remap per view
-  into output arrays allocated once, a new Multiview;
-- the stage as the daemon uses it (default, fresh output arrays per call);
+- the stage: ``Rectifier(calib)(multiview)`` — checks, one remap per view into pooled output
+  arrays (each result is dropped before the next call, so the pool recycles), a new Multiview;
+- the stage without the pool (``pool_size=0``: fresh output arrays per call);
 - for context: the same remap with float (CV_32FC1) maps, and the two-step alternative the stage
   avoids (full-size undistort + rectify, then crop + resize).
 
@@ -67,8 +67,8 @@ def main(argv: list[str] | None = None) -> None:
     mv = Multiview(images=frames, timestamps_ns={v: 0 for v in frames},
                    positions_m={v: 0.0 for v in frames}, rig_kind="multi-eye")
 
-    stage = Rectifier(calib, reuse_buffers=True)
-    fresh = Rectifier(calib)
+    stage = Rectifier(calib)
+    fresh = Rectifier(calib, pool_size=0)
     bufs = {v: np.empty((H, W, 3), np.uint8) for v in calib.views}
 
     def bare():
@@ -120,9 +120,9 @@ def main(argv: list[str] | None = None) -> None:
     base = t_bare["median_s"]
     rows = [
         ["baseline: 3 bare cv2.remap, CV_16SC2 maps", base * 1e3, 1.0],
-        ["rectify stage, buffers allocated once", t_stage["median_s"] * 1e3,
+        ["rectify stage: Rectifier(calib)(multiview)", t_stage["median_s"] * 1e3,
          t_stage["median_s"] / base],
-        ["rectify stage, default (fresh output arrays)", t_fresh["median_s"] * 1e3,
+        ["  stage without pool (fresh arrays per call)", t_fresh["median_s"] * 1e3,
          t_fresh["median_s"] / base],
         ["context: 3 remap with float maps", t_float["median_s"] * 1e3, t_float["median_s"] / base],
         [f"context: two steps (remap {full_size[0]}x{full_size[1]} + resize)",
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     report("bench_rectify", ["case", "median ms", "ratio vs bare remap"], rows,
            {"raw_size": list(RAW), "working_size": [W, H], "repeats": reps,
             "stage_over_bare": t_stage["median_s"] / base,
-            "default_stage_over_bare": t_fresh["median_s"] / base})
+            "unpooled_stage_over_bare": t_fresh["median_s"] / base})
 
 
 if __name__ == "__main__":

@@ -2,14 +2,15 @@
 
 Undistortion, the common rotation, the crop and the resize are all folded into one fixed-point
 map per view (``cv2.initUndistortRectifyMap`` straight to the working size, CV_16SC2), so a view
-costs exactly one ``cv2.remap`` straight into its output array (allocated once with
-``reuse_buffers=True``). Fixed-point maps (1/32 px
+costs exactly one ``cv2.remap`` straight into its output array, taken from a small pool of
+preallocated arrays that are reused once their consumers have let go of them. Fixed-point maps (1/32 px
 interpolation steps) are about twice as fast as float maps at no visible cost.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import cv2
 import numpy as np
@@ -23,16 +24,14 @@ class Rectifier:
     """Rectify Multiviews with a calibration.
 
     calib: the rig's calibration. views: subset of its views to rectify (default all).
-    reuse_buffers: True writes every call into the same output arrays, allocated once (the
-        returned images stay valid only until the next call); False (default) remaps into
-        fresh arrays each call. The default is False because the daemon's pipeline hands each
-        rectified scene through queues to the ring buffer and the recorder on other threads,
-        which may still hold the previous scene when the next one is rectified; the cost is
-        small (see benchmarks/bench_rectify.py). Use True in a loop that consumes or copies
-        each result before the next call.
+    pool_size: output arrays kept per view and reused once nobody else holds them. A returned
+        image is never overwritten while any reference to it (a Multiview in a queue, a slice, a
+        tensor made with torch.from_numpy) is alive — the daemon's pipeline hands scenes through
+        queues to other threads — and a released one is remapped into again, so a steady loop
+        allocates nothing. 0 allocates fresh arrays every call.
     """
 
-    def __init__(self, calib: Calibration, views=None, reuse_buffers: bool = False):
+    def __init__(self, calib: Calibration, views=None, pool_size: int = 4):
         self.calib = calib
         self.views = list(views) if views is not None else calib.views
         unknown = [v for v in self.views if v not in calib.cameras]
@@ -40,15 +39,27 @@ class Rectifier:
             raise DataError(f"calibration {calib.id!r} has no camera {unknown[0]!r} "
                             f"(it has {calib.views}); re-calibrate with this camera")
         self.size = tuple(calib.rectified_size)  # (width, height)
-        self.reuse_buffers = reuse_buffers
+        self.pool_size = int(pool_size)
         self.maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         W, H = self.size
         for v in self.views:
             c = calib.cameras[v]
             self.maps[v] = cv2.initUndistortRectifyMap(
                 c.K, c.dist, c.R, calib.K_rect, (W, H), cv2.CV_16SC2)
-        self._buffers = ({v: np.empty((H, W, 3), np.uint8) for v in self.views}
-                         if reuse_buffers else {})
+        self._pool: dict[str, list[np.ndarray]] = {v: [] for v in self.views}
+
+    def _output(self, view: str) -> np.ndarray:
+        """A free pooled (H, W, 3) array for ``view``, or a new one (pooled while room is left)."""
+        pool = self._pool[view]
+        for i in range(len(pool)):
+            # References: the pool's list and getrefcount's own argument. Anything more is a
+            # consumer still holding the image (or a view of it): leave it alone.
+            if sys.getrefcount(pool[i]) <= 2:
+                return pool[i]
+        out = np.empty((self.size[1], self.size[0], 3), np.uint8)
+        if len(pool) < self.pool_size:
+            pool.append(out)
+        return out
 
     def remap_view(self, view: str, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """One raw (h, w, 3) uint8 image of ``view`` → rectified (H, W, 3) uint8 (into ``out``)."""
@@ -77,8 +88,7 @@ class Rectifier:
                             f"(it has {mv.views}); check the rig's cameras")
         images = {}
         for v in self.views:
-            out = self._buffers[v] if self.reuse_buffers else None
-            images[v] = self.remap_view(v, mv.images[v], out)
+            images[v] = self.remap_view(v, mv.images[v], self._output(v))
         positions = {v: self.calib.cameras[v].position_m for v in self.views}
         return dataclasses.replace(
             mv,

@@ -192,16 +192,21 @@ def test_rectifier_output_multiview(equal):
     assert m1.dtype == np.int16 and m1.shape == (H, W, 2) and m2.shape == (H, W)
     bare = cv2.remap(raw.images["right"], m1, m2, cv2.INTER_LINEAR)
     np.testing.assert_array_equal(mv.images["right"], bare)
-    # by default every call gets its own arrays (scenes wait in queues on other threads) …
+    # pooled outputs: never overwritten while held, reused once released
     kept = mv.images["center"].copy()
+    held_id = id(mv.images["center"])
     again = rect(raw)
     assert again.images["center"] is not mv.images["center"]
     np.testing.assert_array_equal(mv.images["center"], kept)
-    # … and with reuse_buffers the output arrays are allocated once and written in place
-    reuse = Rectifier(cal, reuse_buffers=True)
-    first = reuse(raw).images["center"]
-    assert reuse(raw).images["center"] is first
-    np.testing.assert_array_equal(first, kept)
+    crop = again.images["right"][10:20]  # a view of the array keeps it held too
+    del mv
+    third = rect(raw)
+    assert id(third.images["center"]) == held_id  # the released array is remapped into again
+    assert third.images["right"] is not again.images["right"]
+    assert crop.base is not None
+    unpooled = Rectifier(cal, pool_size=0)
+    a, b = unpooled(raw), unpooled(raw)
+    assert a.images["center"] is not b.images["center"]
 
 
 def test_rectifier_refuses_wrong_size_and_missing_view(equal):
@@ -224,7 +229,7 @@ def test_charuco_pair_calibrates_from_partly_seen_boards():
 
     board = parse_board("charuco:7x5:40:30:DICT_4X4_50")
     rig = collinear_rig({"center": 0.0, "right": 50.0}, views=("center", "right"))
-    dets, _, _ = board_views(rig.raw_cameras, board, 7, seed=5, distance_m=(0.45, 0.9))
+    dets, _, _ = board_views(rig.raw_cameras, board, 10, seed=5, distance_m=(0.4, 0.9))
     # hide a third of the right view's corners in every other frame (a finger, a glare)
     for i, f in enumerate(sorted(dets["right"])):
         if i % 2 == 0:

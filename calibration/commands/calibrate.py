@@ -185,6 +185,6 @@ def _preview(calib, detections, folders, rectifier_cls, preview_image):
     best = max(sorted(frames), key=lambda f: sum(f in d for d in detections.values()))
     if not all(best in folders[v] for v in calib.views):
         return None
-    rect = rectifier_cls(calib, reuse_buffers=False)
+    rect = rectifier_cls(calib, pool_size=0)
     views = {v: rect.remap_view(v, _reader(folders[v][best], gray=False)()) for v in calib.views}
     return preview_image(views, calib.views)
