@@ -44,7 +44,7 @@ import numpy as np
 import yaml
 
 from calibration.collinear import CameraGeometry
-from capture.multiview import ordered_views
+from calibration.views import rig_order
 from rig.errors import DataError
 
 FORMAT = "rigd-calibration"
@@ -98,7 +98,7 @@ class Calibration:
 
     @property
     def views(self) -> list[str]:
-        return ordered_views(self.cameras)
+        return rig_order(self.cameras)
 
     @property
     def focal_px(self) -> float:
@@ -340,7 +340,7 @@ def load_calibration(
         raise DataError(
             f"calibration {str(p)!r}: made for {len(cal.cameras)} cameras "
             f"({', '.join(cal.views)}), the rig has {len(set(views))} "
-            f"({', '.join(ordered_views(set(views)))}); calibrate this rig with `rigd calibrate`"
+            f"({', '.join(rig_order(set(views)))}); calibrate this rig with `rigd calibrate`"
         )
     if image_size is not None:
         sizes = image_size if isinstance(image_size, dict) else {v: image_size for v in cal.cameras}

@@ -20,7 +20,7 @@ import numpy as np
 
 from calibration.board import BoardDetection, BoardSpec
 from calibration.intrinsics import Intrinsics
-from capture.multiview import ordered_views
+from calibration.views import rig_order
 from rig.errors import DataError
 
 #: Board views seen by both cameras of a pair needed for its stereo calibration.
@@ -59,7 +59,7 @@ class Extrinsics:
 def choose_reference(views) -> str:
     """The reference view: ``center`` if there is one, else the middle view of an odd rig in
     left-to-right order, else the leftmost (a plain stereo pair is referenced to its left)."""
-    order = ordered_views(views)
+    order = rig_order(views)
     if "center" in order:
         return "center"
     return order[len(order) // 2] if len(order) % 2 else order[0]
@@ -104,7 +104,7 @@ def multi_eye_extrinsics(
     rotations = {ref: np.eye(3)}
     translations = {ref: np.zeros(3)}
     rms, counts = {}, {}
-    for view in ordered_views(detections):
+    for view in rig_order(detections):
         if view == ref:
             continue
         frames, obj, img_ref, img_v = _pair_points(board, detections[ref], detections[view])
@@ -150,7 +150,7 @@ def moving_eye_extrinsics(
     """
     ref = reference or choose_reference(detections)
     K, dist = intrinsics.K, intrinsics.dist
-    stops = ordered_views(detections)
+    stops = rig_order(detections)
     per_stop: dict[str, list[np.ndarray]] = {v: [] for v in stops}
     sq_err: dict[str, list[float]] = {v: [] for v in stops}
     frames = sorted(set.intersection(*(set(d) for d in detections.values())))
@@ -243,7 +243,7 @@ def refine_jointly(
     equations (a few hundred parameters), OpenCV's projection Jacobian chained through the pose
     composition. Returns (intrinsics, extrinsics, overall RMS px).
     """
-    views = ordered_views(detections)
+    views = rig_order(detections)
     ref = extrinsics.reference
     sides = [v for v in views if v != ref]
     obj_all = board.object_points().astype(np.float64)

@@ -24,7 +24,7 @@ from calibration.extrinsics import (
     refine_jointly,
 )
 from calibration.intrinsics import MIN_VIEWS, Intrinsics, calibrate_intrinsics
-from capture.multiview import ordered_views
+from calibration.views import rig_order
 from rig.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -103,7 +103,7 @@ def calibrate_rig(
     """
     if rig_kind not in RIG_KINDS:
         raise DataError(f"rig kind {rig_kind!r}: expected one of {list(RIG_KINDS)}")
-    views = ordered_views(detections)
+    views = rig_order(detections)
     if len(views) < 2:
         raise DataError(f"calibration needs at least two views (cameras or rail stops), got "
                         f"{views}; lay the images out as DIR/<view>/<frame>.png")

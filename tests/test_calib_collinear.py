@@ -183,3 +183,14 @@ def test_views_that_share_no_area_are_refused():
     cams["right"].R = _rot([0, 80, 0]) @ cams["right"].R  # looking sideways
     with pytest.raises(DataError, match="no usable image area"):
         collinear_rectify(cams, "center", SIZE)
+
+
+def test_rig_order_places_numbered_stops_by_position():
+    from calibration.extrinsics import choose_reference
+    from calibration.views import rig_order
+
+    names = ["right2", "center", "left", "right", "left2", "bottom", "top", "cam0"]
+    assert rig_order(names) == ["left2", "left", "center", "right", "right2", "top", "bottom",
+                                "cam0"]
+    assert choose_reference(["cam0", "cam1", "cam2"]) == "cam1"
+    assert choose_reference(["left", "right"]) == "left"

@@ -3,7 +3,7 @@
 Images are laid out as ``DIR/<view>/<frame>.<png|jpg>``, the same frame names in every view
 folder (a frame name = one moment for a multi-eye rig, one board placement swept by every stop for
 a moving-eye rig). Without ``--rig`` the views are the folders, ordered left to right by their
-names (left, center, right, then top, bottom, then any other names sorted); the reference is
+names (left2, left, center, right, right2, then top, bottom, then any other names sorted); the reference is
 ``center``, else the middle folder of an odd count, else the leftmost (a plain stereo pair is
 referenced to ``left``). ``--collect`` first captures board views live from the rig into DIR.
 """
@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     from calibration.pipeline import calibrate_rig, detect_views
     from calibration.rectify import Rectifier
     from calibration.report import build_report, format_report, preview_image, save_report
-    from capture.multiview import ordered_views
+    from calibration.views import rig_order
     from rig.config import load_rig
 
     board = parse_board(args.board)
@@ -136,8 +136,8 @@ def run(args: argparse.Namespace) -> int:
     if cfg is not None:
         want = _rig_views(cfg)
         if want is not None and set(want) != set(folders):
-            raise DataError(f"--images {args.images!r}: view folders {ordered_views(folders)} do not "
-                            f"match the rig's cameras {ordered_views(want)}; name one folder per "
+            raise DataError(f"--images {args.images!r}: view folders {rig_order(folders)} do not "
+                            f"match the rig's cameras {rig_order(want)}; name one folder per "
                             f"camera")
         if kind == "moving-eye" and cfg.rail is not None and len(folders) != len(cfg.rail.stops_mm):
             raise DataError(f"--images {args.images!r}: {len(folders)} stop folders, the rail has "
@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= margin < 0.5:
         raise ConfigError(f"--margin: expected a fraction from 0 to 0.5, got {margin}")
 
-    views = ordered_views(folders)
+    views = rig_order(folders)
     jobs = [(v, f, _reader(p)) for v in views for f, p in sorted(folders[v].items())]
     log.info("detecting %s in %d images of views %s", board.spec(), len(jobs), views)
     detections, sizes, seen = detect_views(board, jobs)
