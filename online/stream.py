@@ -432,6 +432,8 @@ class RerunStream:
                 h, w = d.shape
                 cam = (f.focal_px, w, h)
                 if cam != self._last_camera:
+                    # the world is the center camera's frame: x right, y down, z forward
+                    rec.log("world", rr.ViewCoordinates.RDF, static=True)
                     rec.log(
                         "world/camera",
                         rr.Pinhole(focal_length=f.focal_px, width=w, height=h,
