@@ -5,6 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from calibration.collinear import (
     CameraGeometry,
@@ -194,3 +196,26 @@ def test_rig_order_places_numbered_stops_by_position():
                                 "cam0"]
     assert choose_reference(["cam0", "cam1", "cam2"]) == "cam1"
     assert choose_reference(["left", "right"]) == "left"
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    left_mm=st.floats(10, 80),
+    right_mm=st.floats(10, 80),
+    yaw=st.floats(-3, 3),
+    pitch=st.floats(-3, 3),
+    margin=st.floats(0, 0.2),
+)
+def test_any_collinear_rig_aligns_rows_and_scales_disparity(seed, left_mm, right_mm, yaw, pitch,
+                                                            margin):
+    d = _rot([0, yaw, pitch]) @ np.array([1.0, 0, 0])
+    cams = make_rig({"left": tuple(-left_mm * d), "center": (0, 0, 0),
+                     "right": tuple(right_mm * d)}, seed=seed)
+    rect = collinear_rectify(cams, "center", (320, 240), margin=margin)
+    r = _rectified(cams, rect, _points(60, seed))
+    for v in ("left", "right"):
+        np.testing.assert_allclose(r[v][:, 1], r["center"][:, 1], atol=2e-3)
+    dl = r["left"][:, 0] - r["center"][:, 0]
+    dr = r["center"][:, 0] - r["right"][:, 0]
+    np.testing.assert_allclose(dl * right_mm, dr * left_mm, rtol=1e-3, atol=2e-3)
