@@ -28,8 +28,9 @@ MIN_PAIR_VIEWS = 3
 #: Corners two views of a ChArUco board must share to count as a pair view.
 MIN_SHARED_CORNERS = 6
 #: A moving-eye board view in which the camera appears rotated by more than this between stops
-#: means the board (or the camera mount) moved during the sweep.
-MAX_STOP_ROTATION_DEG = 0.5
+#: means the board (or the camera mount) moved during the sweep (board-pose noise of a real
+#: camera stays well below this).
+MAX_STOP_ROTATION_DEG = 1.0
 
 
 @dataclass

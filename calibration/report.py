@@ -41,6 +41,8 @@ class QualityReport:
     positions_mm: dict[str, float]
     baseline_ratios: dict[str, float]
     offaxis_mm: dict[str, float] = field(default_factory=dict)
+    rail_direction: list[float] | None = None
+    stop_spread_mm: dict[str, float] = field(default_factory=dict)
 
     @property
     def worst_misalignment_px(self) -> float:
@@ -107,6 +109,9 @@ def build_report(calib: Calibration, detections: dict[str, dict[str, BoardDetect
         positions_mm={v: c.position_m * 1000 for v, c in calib.cameras.items()},
         baseline_ratios=baseline_ratios(calib),
         offaxis_mm=dict(calib.extra.get("offaxis_mm", {})),
+        rail_direction=(list(map(float, calib.extra["rail_direction"]))
+                        if "rail_direction" in calib.extra else None),
+        stop_spread_mm=dict(calib.extra.get("stop_spread_mm", {})),
     )
 
 
@@ -129,6 +134,11 @@ def format_report(rep: QualityReport) -> str:
             f"{'' if v not in rep.misalignment_median_px else f'{rep.misalignment_median_px[v]:.3f}':>8} "
             f"{'' if v not in rep.misalignment_max_px else f'{rep.misalignment_max_px[v]:.3f}':>8}"
         )
+    if rep.rail_direction is not None:
+        d = ", ".join(f"{x:+.4f}" for x in rep.rail_direction)
+        spread = ", ".join(f"{v} {s:.3f}" for v, s in rep.stop_spread_mm.items())
+        lines.append(f"rail direction in the camera frame: [{d}]; stop position spread over "
+                     f"sweeps (mm): {spread}")
     lines.append("|Δ|: rectified row (column for top/bottom) misalignment of board corners "
                  "against the reference; ratio: baseline / reference baseline")
     return "\n".join(lines)

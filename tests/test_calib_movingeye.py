@@ -92,3 +92,16 @@ def test_board_moved_during_a_sweep_is_refused(calibrated):
         calibrate_rig(board, dets, {v: (RAW_W, RAW_H) for v in stops}, (480, 270),
                       rig_kind="moving-eye")
     assert "\n" not in str(e.value)
+
+
+def test_report_shows_rail_and_row_alignment(calibrated):
+    from calibration.report import build_report, format_report
+
+    _, rail_cam, _, res, _, _ = calibrated
+    rep = build_report(res.calibration, res.detections)
+    assert np.degrees(np.arccos(np.dot(rep.rail_direction, rail_cam))) < 0.3
+    assert all(s < 0.5 for s in rep.stop_spread_mm.values())
+    assert rep.baseline_ratios["left"] == pytest.approx(35 / 45, rel=0.01)
+    assert rep.misalignment_median_px["right"] < 0.05
+    text = format_report(rep)
+    assert "rail direction" in text and "moving-eye" in text
