@@ -40,7 +40,8 @@ class Extrinsics:
     rotations: view → (3, 3) world→camera. translations: view → (3,) m.
     rms_px: view → stereo (multi-eye) or board-pose (moving-eye) reprojection RMS in px.
     rail_direction: (3,) unit rail axis in the world frame (moving-eye only).
-    position_spread_m: view → std over frames of the measured stop centre (moving-eye only).
+    position_spread_m: view → std over frames of the measured stop position along the rail (m,
+        moving-eye only).
     """
 
     kind: str
@@ -188,10 +189,12 @@ def moving_eye_extrinsics(
             f"{MIN_PAIR_VIEWS}; keep the board fully visible from all stops during each sweep"
         )
     measured = {v: np.mean(per_stop[v], axis=0) for v in stops}
-    spread = {v: float(np.linalg.norm(np.std(per_stop[v], axis=0))) for v in stops}
     _, direction, _ = fit_line(np.stack([measured[v] for v in stops]))
     if direction @ (measured[stops[-1]] - measured[stops[0]]) < 0:
         direction = -direction  # point from the first stop to the last (left → right)
+    # Repeatability of each stop's position along the rail over the board placements (what the
+    # baselines depend on; the depth component of a single board pose is far noisier).
+    spread = {v: float(np.std(np.asarray(per_stop[v]) @ direction)) for v in stops}
     rotations, translations = {}, {}
     for v in stops:
         # The rail model: same orientation everywhere, centres exactly on a line through the

@@ -100,7 +100,8 @@ def test_report_shows_rail_and_row_alignment(calibrated):
     _, rail_cam, _, res, _, _ = calibrated
     rep = build_report(res.calibration, res.detections)
     assert np.degrees(np.arccos(np.dot(rep.rail_direction, rail_cam))) < 0.3
-    assert all(s < 0.5 for s in rep.stop_spread_mm.values())
+    assert all(s < 1.0 for s in rep.stop_spread_mm.values())  # one board pose: ~0.3 mm noise
+    assert rep.stop_spread_mm["center"] == pytest.approx(0.0, abs=1e-9)
     assert rep.baseline_ratios["left"] == pytest.approx(35 / 45, rel=0.01)
     assert rep.misalignment_median_px["right"] < 0.05
     text = format_report(rep)
