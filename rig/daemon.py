@@ -87,10 +87,10 @@ def make_rectifier(cfg: RigConfig, source: RigSource):
             f"rig {cfg.name!r} ({cfg.kind}) gives raw frames and has no calibration: run "
             "`rigd calibrate` and set `calibration: FILE` in the rig file"
         )
-    from calibration.calibfile import load_calibration
+    from calibration.calibfile import load_for_rig
     from calibration.rectify import Rectifier
 
-    return Rectifier(load_calibration(cfg.calibration))
+    return Rectifier(load_for_rig(cfg))  # also checks views, stops and raw sizes fit the rig
 
 
 class SceneDirSource(RigSource):
