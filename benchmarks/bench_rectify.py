@@ -114,25 +114,30 @@ def main(argv: list[str] | None = None) -> None:
             t0 = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - t0)
-    med = {k: {"median_s": float(np.median(v))} for k, v in times.items()}
+    med = {k: {"median_s": float(np.median(v)), "min_s": float(np.min(v))}
+           for k, v in times.items()}
     t_bare, t_stage, t_fresh, t_float = med["bare"], med["stage"], med["fresh"], med["float"]
     t_two = time_it(two_step, max(3, reps // 3))
-    base = t_bare["median_s"]
+    base, base_min = t_bare["median_s"], t_bare["min_s"]
+
+    def row(label, t):
+        mn = t.get("min_s", t["median_s"])
+        return [label, t["median_s"] * 1e3, t["median_s"] / base, mn * 1e3, mn / base_min]
+
     rows = [
-        ["baseline: 3 bare cv2.remap, CV_16SC2 maps", base * 1e3, 1.0],
-        ["rectify stage: Rectifier(calib)(multiview)", t_stage["median_s"] * 1e3,
-         t_stage["median_s"] / base],
-        ["  stage without pool (fresh arrays per call)", t_fresh["median_s"] * 1e3,
-         t_fresh["median_s"] / base],
-        ["context: 3 remap with float maps", t_float["median_s"] * 1e3, t_float["median_s"] / base],
-        [f"context: two steps (remap {full_size[0]}x{full_size[1]} + resize)",
-         t_two["median_s"] * 1e3, t_two["median_s"] / base],
+        row("baseline: 3 bare cv2.remap, CV_16SC2 maps", t_bare),
+        row("rectify stage: Rectifier(calib)(multiview)", t_stage),
+        row("  stage without pool (fresh arrays per call)", t_fresh),
+        row("context: 3 remap with float maps", t_float),
+        row(f"context: two steps (remap {full_size[0]}x{full_size[1]} + resize)", t_two),
     ]
     print(f"rectify 3 × {RAW[0]}x{RAW[1]} → {W}x{H}, OpenCV threads {cv2.getNumThreads()}, "
           f"{reps} repeats")
-    report("bench_rectify", ["case", "median ms", "ratio vs bare remap"], rows,
+    # On a shared machine the minimum over rounds is the cleaner estimate of the cost itself.
+    report("bench_rectify", ["case", "median ms", "ratio", "min ms", "ratio of min"], rows,
            {"raw_size": list(RAW), "working_size": [W, H], "repeats": reps,
             "stage_over_bare": t_stage["median_s"] / base,
+            "stage_over_bare_min": t_stage["min_s"] / base_min,
             "unpooled_stage_over_bare": t_fresh["median_s"] / base})
 
 

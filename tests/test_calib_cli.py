@@ -126,6 +126,11 @@ def test_bad_input_gives_one_line_errors(sim_images, tmp_path):
     cv2.imwrite(str(mixed / "right" / "zzz.png"), cv2.resize(im, (320, 180)))
     cases.append((["--images", str(mixed), "--board", "checkerboard:9x6:30"], DataError,
                   r"320×180.*640×360|640×360.*320×180"))
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(few, corrupt)
+    (corrupt / "left" / "000.png").write_bytes(b"not a png")
+    cases.append((["--images", str(corrupt), "--board", "checkerboard:9x6:30"], DataError,
+                  r"000.png.*cannot be read"))
     for argv, exc, match in cases:
         with pytest.raises(exc, match=match) as e:
             _run([*argv, "-o", out])
@@ -174,3 +179,16 @@ def test_collect_sim_source_has_the_rig_sources_raw_cameras():
         other = board_src.rig.raw_cameras[v]
         for name in ("K", "dist", "R", "t"):
             np.testing.assert_array_equal(getattr(cam, name), getattr(other, name))
+
+
+def test_coverage_hint_names_the_empty_ninths():
+    from calibration.commands.collect import Coverage
+
+    cov = Coverage()
+    cov.add(np.array([[10.0, 10.0], [50.0, 40.0]]), (300, 150))  # top-left ninth only
+    hint = cov.hint()
+    assert hint.startswith("move the board to:") and "top-left" not in hint
+    assert all(c in hint for c in ("top-right", "bottom-left", "middle", "bottom-right"))
+    xs, ys = np.meshgrid(np.linspace(1, 299, 7), np.linspace(1, 149, 7))
+    cov.add(np.stack([xs.ravel(), ys.ravel()], 1), (300, 150))
+    assert "coverage good" in cov.hint()
