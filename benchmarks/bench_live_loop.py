@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
          lv["steps_per_s"] / iso_rate, "", lv["e2e_median_s"], lv["capture_fps"]],
     ]
     report(
-        "bench_live_loop",
+        "bench_live_loop_quick" if a.quick else "bench_live_loop",
         ["run", "image", "crop", "batch", "steps/s", "ratio vs isolated", "inference s",
          "grab→log median s", "capture fps"],
         rows,

@@ -50,6 +50,7 @@ class DaemonOptions:
     steps: int | None = None
     duration_s: float | None = None
     data_dir: str | None = None
+    record_dir: str | None = None  # also write every rectified scene here (capture.recorder)
     stream: StreamConfig = field(default_factory=StreamConfig)
     status_every_s: float = 1.0
     log_every_s: float = 10.0
@@ -189,6 +190,7 @@ class Daemon:
         self.result: dict[str, object] = {}
         self.stop_reason = ""
         self._opened: RigSource | None = None
+        self.writer = None
 
     # -- construction --------------------------------------------------------------------------
     def _build_source(self) -> RigSource:
@@ -274,7 +276,15 @@ class Daemon:
 
         self.loop = FinetuneLoop(lcfg, self.buffer, trainer, make_reference=reference,
                                  on_frame=self.stream.submit, device=device)
-        self.pipeline = Pipeline(source, rectifier=rectifier, buffer=self.buffer, size=(h, w))
+        record = None
+        if self.opts.record_dir:
+            from capture.recorder import SceneWriter
+
+            self.writer = SceneWriter(self.opts.record_dir)
+            record = self.writer.write
+            log.info("recording rectified scenes to %s", self.opts.record_dir)
+        self.pipeline = Pipeline(source, rectifier=rectifier, buffer=self.buffer, size=(h, w),
+                                 record=record)
 
     # -- running -------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> int:

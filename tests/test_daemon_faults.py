@@ -13,6 +13,7 @@ import time
 
 import pytest
 
+from capture.recorder import find_scenes, read_scene
 from capture.source import RigSource, SimSource
 from online.stream import StreamConfig, port_open, rerun_executable
 from rig.config import load_rig
@@ -79,7 +80,7 @@ def test_camera_dropout_and_vanished_viewer_do_not_stop_training(tmp_path):
             time.sleep(0.05)
         camera = FlakyCamera(SimSource(cfg), fail=range(6, 8), stall_at=12, stall_s=1.0)
         opts = DaemonOptions(
-            steps=30, show_every=2,
+            steps=30, show_every=2, record_dir=str(tmp_path / "scenes"),
             stream=StreamConfig(sink="connect", url=f"rerun+http://127.0.0.1:{port}/proxy",
                                 probe_interval_s=0.2),
         )
@@ -112,6 +113,11 @@ def test_camera_dropout_and_vanished_viewer_do_not_stop_training(tmp_path):
     assert camera.calls > 15  # capture went on after the failures and the stall
     assert r["stream_connects"] == 1 and r["stream_disconnects"] == 1
     assert r["stream_logged"] > 0 and r["stream_dropped_offline"] > 0
+    # the scenes recorded alongside are all complete, and all of them were flushed at the stop
+    scenes = find_scenes(tmp_path / "scenes")
+    assert len(scenes) == r["record_out"] == d.writer.written > 10
+    assert read_scene(scenes[-1]).size == (64, 128)
+    assert not list((tmp_path / "scenes").glob(".tmp-*"))
 
 
 def test_mailbox_drops_oldest_and_never_blocks():

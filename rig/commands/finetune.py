@@ -43,6 +43,8 @@ def add_parser(sub) -> None:
         "--rerun", nargs="+", metavar="SINK",
         help="save FILE.rrd | connect [URL] | serve | none (default: the rig file's rerun section)",
     )
+    p.add_argument("--record", metavar="DIR", help="also record the rectified scenes to DIR "
+                   "(as `rigd capture` does; dropped, not waited for, when the disk is slow)")
     p.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the final summary as JSON")
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"),
@@ -95,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         log.info("no --rig given: using the built-in simulated rig")
     opts = DaemonOptions(
         checkpoint=args.checkpoint, checkpoint_dir=args.checkpoint_dir, steps=args.steps,
-        duration_s=args.duration, data_dir=args.data, stream=stream_config(args.rerun, cfg),
+        duration_s=args.duration, data_dir=args.data, record_dir=args.record, stream=stream_config(args.rerun, cfg),
         device=args.device,
     )
     daemon = Daemon(cfg, opts)
