@@ -229,6 +229,7 @@ class FinetuneLoop:
         self._thread: threading.Thread | None = None
         self.failed: BaseException | None = None
         self.done = threading.Event()  # max_steps reached (or the thread ended)
+        self.heartbeat = time.monotonic()  # last sign of life of the thread (for the watchdog)
         self._lock = threading.Lock()  # held while the trainer is used (step, save, predict)
         self._reference = make_reference() if make_reference is not None else None
         self._good_state = copy.deepcopy(trainer.state_dict())
@@ -290,13 +291,14 @@ class FinetuneLoop:
         torch.set_num_threads(self.cfg.torch_threads)
         try:
             while not self._stop.is_set() and not self.buffer.wait_for(self.cfg.min_scenes, 0.2):
-                pass
+                self.heartbeat = time.monotonic()
             if self._stop.is_set():
                 return
             self._snapshot_eval_set()
             while not self._stop.is_set():
                 if self.cfg.max_steps is not None and self.stats.steps_run >= self.cfg.max_steps:
                     break
+                self.heartbeat = time.monotonic()
                 self._one_step()
         except BaseException as e:  # record it: the daemon reports it and exits non-zero
             self.failed = e

@@ -301,10 +301,11 @@ class Daemon:
         log.info("ready: fine-tuning on %s (%s)", self.cfg.name,
                  "recorded scenes" if self.opts.data_dir else self.cfg.kind)
         wd = self.notifier.watchdog_interval_s
-        tick = min(self.opts.status_every_s, wd) if wd else self.opts.status_every_s
         next_status = next_log = next_wd = time.monotonic()
         while True:
-            if stop.wait(max(0.0, min(next_status, next_wd) - time.monotonic()) if wd else tick):
+            # wake for the next status/watchdog time, and at least every 0.1 s to notice the end
+            due = min(next_status, next_wd) if wd else next_status
+            if stop.wait(min(0.1, max(0.0, due - time.monotonic()))):
                 self.stop_reason = "signal"
                 break
             now = time.monotonic()
@@ -318,8 +319,9 @@ class Daemon:
                 self.stop_reason = f"{self.opts.duration_s:g} s elapsed"
                 break
             if wd and now >= next_wd:
-                # Ping only while the trainer thread lives: a hung daemon must be restarted.
-                if self.loop.alive:
+                # Ping only while the trainer thread lives and moves (a step, or a wait for
+                # scenes, within 90 % of the watchdog timeout): a hung daemon must be restarted.
+                if self.loop.alive and time.monotonic() - self.loop.heartbeat < 1.8 * wd:
                     self.notifier.watchdog()
                 next_wd = now + wd
             if now >= next_status:

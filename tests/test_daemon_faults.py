@@ -222,3 +222,50 @@ def test_pipeline_rectifies_raw_scenes_and_resizes_to_the_buffer():
     st = p2.stats()
     assert len(buf2) == 0 and st["rectify_errors"] >= 1
     assert st["rectify_errors"] + st["dropped_before_rectify"] == 3
+
+
+def test_watchdog_pings_stop_while_a_step_hangs(tmp_path, monkeypatch):
+    """WATCHDOG=1 only while the training thread shows signs of life: a step hung for longer
+    than the watchdog timeout stops the pings (systemd would restart the daemon)."""
+    from online.trainer import Trainer
+
+    real_step = Trainer.step
+    calls = {"n": 0}
+
+    def step(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            time.sleep(2.0)  # a hang, 5× the watchdog timeout below
+        return real_step(self, batch)
+
+    monkeypatch.setattr(Trainer, "step", step)
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    path = str(tmp_path / "notify.sock")
+    srv.bind(path)
+    srv.settimeout(0.05)
+    pings: list[float] = []
+    stop = threading.Event()
+
+    def receive():
+        while not stop.is_set():
+            try:
+                if srv.recv(512) == b"WATCHDOG=1":
+                    pings.append(time.monotonic())
+            except TimeoutError:
+                pass
+
+    rx = threading.Thread(target=receive)
+    rx.start()
+    try:
+        cfg = load_rig(tiny_rig(tmp_path))
+        n = Notifier(path, watchdog_usec=400_000)  # ping every 0.2 s, alive = within 0.36 s
+        d = Daemon(cfg, DaemonOptions(steps=5), notifier=n)
+        assert d.run(threading.Event()) == 0
+    finally:
+        stop.set()
+        rx.join()
+        srv.close()
+    gaps = [b - a for a, b in zip(pings, pings[1:], strict=False)]
+    assert len(pings) >= 3
+    assert max(gaps) >= 1.5  # silent during the hang
+    assert sorted(gaps)[len(gaps) // 2] < 0.5  # otherwise every ~0.2 s
