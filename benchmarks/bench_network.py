@@ -1,0 +1,171 @@
+"""Stereo network speed on this machine: forward and training step of both presets, beside
+OpenCV StereoSGBM on the same images (the baseline every ratio is against, same run).
+
+- forward: one center–right pair, eval mode, no grad (what inference costs);
+- step: one three-view sample (center–right and center–left pairs, B = 1) through the full
+  multiscopic loss, backward and Adam — what one online fine-tuning step costs;
+- variants: fp32 (NCDHW), fp32 + channels_last_3d, bf16 autocast + channels_last_3d (the
+  default on CPU; the disparity regression stays fp32);
+- accuracy of bf16: the small preset is trained briefly on sim scenes in fp32, then the same
+  weights predict in fp32 and in bf16; both EPEs against ground truth are reported.
+
+Sizes 256×512 and 384×1248 (KITTI-like). The paper preset is slow on CPU (DESIGN: 7.1 s
+forward, 30 s forward+backward per pair in the authors' code): it runs at 256×512 only, once,
+unless ``--paper-large``; ``--quick`` keeps one repeat, the small preset's bf16 variant and the
+paper preset's forward.
+
+    python -m benchmarks.bench_network [--quick] [--threads 2] [--paper-large]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+import torch
+
+from benchmarks.common import report
+from online.metrics import disparity_metrics
+from online.network import MultiscopicNet, count_parameters, match
+from online.sgbm import sgbm_disparity
+from online.trainer import TrainConfig, Trainer
+
+SIZES = ((256, 512), (384, 1248))
+VARIANTS = {  # name → (channels_last_3d, bf16 autocast)
+    "fp32": (False, False),
+    "fp32+cl3d": (True, False),
+    "bf16+cl3d": (True, True),
+}
+
+
+def time_it(fn, repeat: int, warmup: int = 1) -> dict[str, float]:
+    """Min wall and min process-CPU seconds of ``repeat`` calls after ``warmup`` calls. On a
+    shared CPU the CPU time (threads × busy time) is the steadier of the two."""
+    for _ in range(warmup):
+        fn()
+    walls, cpus = [], []
+    for _ in range(repeat):
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+    return {"min_s": min(walls), "cpu_s": min(cpus), "n": repeat}
+
+
+def _scene(h: int, w: int):
+    from capture.sim import SimConfig, SimRig
+
+    return SimRig(SimConfig(width=w, height=h, focal_px=0.875 * w, seed=3, supersample=1)).render()
+
+
+def _tensors(mv) -> dict[str, torch.Tensor]:
+    return {v: torch.from_numpy(im).permute(2, 0, 1).float().div(255).contiguous()[None]
+            for v, im in mv.images.items()}
+
+
+def _trainer(preset: str, cl: bool, bf16: bool) -> Trainer:
+    torch.manual_seed(0)
+    net = MultiscopicNet(preset, channels_last=cl)
+    return Trainer(TrainConfig(preset=preset, cpu_bf16=bf16), net=net, device="cpu")
+
+
+def bench_net(preset: str, variant: str, mv, repeat: int, step: bool, warmup: int = 1) -> dict:
+    cl, bf16 = VARIANTS[variant]
+    tr = _trainer(preset, cl, bf16)
+    images = _tensors(mv)
+    batch = {"images": images, "scales": {"left": torch.ones(1), "right": torch.ones(1)}}
+
+    def fwd():
+        tr.predict({"center": images["center"], "right": images["right"]})
+
+    out = {"forward": time_it(fwd, repeat, warmup=warmup)}
+    if step:
+        out["step"] = time_it(lambda: tr.step(batch), repeat, warmup=warmup)
+    out["params"] = count_parameters(tr.net)
+    return out
+
+
+def bf16_accuracy(steps: int) -> dict:
+    """Train small briefly (fp32) on sim scenes, then EPE of the same weights in fp32 vs bf16."""
+    from capture.sim import SimConfig, SimRig
+    from online.data import SceneDataset, collate
+
+    torch.manual_seed(0)
+    scenes = [SimRig(SimConfig(width=256, height=128, focal_px=224.0, seed=s,
+                               supersample=1)).render() for s in range(4)]
+    batch = collate([SceneDataset(scenes=scenes)[i] for i in range(4)])
+    gt = batch.pop("disparity")
+    batch.pop("occlusion", None)
+    tr = Trainer(TrainConfig(max_disp=32, lr=1e-3, cpu_bf16=False), device="cpu")
+    for _ in range(steps):
+        tr.step(batch)
+    res = {}
+    for name, bf in (("fp32", False), ("bf16", True)):
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf):
+            tr.net.eval()
+            d, _ = match(tr.net, batch["images"]["center"], batch["images"]["right"], "right")
+        res[name] = float(np.mean([disparity_metrics(d[i, 0].float(), gt[i, 0])["epe"]
+                                   for i in range(4)]))
+        res[f"pred_{name}"] = d.float()
+    res["mean_abs_diff_px"] = float((res.pop("pred_fp32") - res.pop("pred_bf16")).abs().mean())
+    res["train_steps"] = steps
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="torch threads (use 1 while other jobs share the CPU: 2 spin-waiting "
+                         "OpenMP threads on a busy 2-core machine run many times slower)")
+    ap.add_argument("--paper-large", action="store_true", help="also the paper preset at 384×1248")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    repeat = 1 if args.quick else 3
+    rows, notes = [], []
+    load0 = os.getloadavg()[0]
+    for h, w in SIZES:
+        mv = _scene(h, w)
+        c, r = mv.images["center"], mv.images["right"]
+        sg = time_it(lambda c=c, r=r: sgbm_disparity(c, r, 64), repeat, warmup=1)
+        base = sg["min_s"]
+        rows.append(["sgbm", f"{h}x{w}", "opencv", base, sg["cpu_s"], "", "", 1.0, "", ""])
+        small_variants = ["bf16+cl3d"] if args.quick else list(VARIANTS)
+        for variant in small_variants:
+            res = bench_net("small", variant, mv, repeat, step=True)
+            rows.append(["small", f"{h}x{w}", variant, res["forward"]["min_s"],
+                         res["forward"]["cpu_s"], res["step"]["min_s"], res["step"]["cpu_s"],
+                         res["forward"]["min_s"] / base, res["step"]["min_s"] / base,
+                         res["params"]])
+        if (h, w) == SIZES[0] or args.paper_large:
+            paper_variants = ["bf16+cl3d"] if args.quick else ["fp32", "bf16+cl3d"]
+            for variant in paper_variants:
+                res = bench_net("paper", variant, mv, 1, step=not args.quick, warmup=0)
+                st = res.get("step", {}).get("min_s", "")
+                st_cpu = res.get("step", {}).get("cpu_s", "")
+                rows.append(["paper", f"{h}x{w}", variant, res["forward"]["min_s"],
+                             res["forward"]["cpu_s"], st, st_cpu, res["forward"]["min_s"] / base,
+                             st / base if st != "" else "", res["params"]])
+            if args.quick:
+                notes.append("paper preset: training step skipped (--quick)")
+        else:
+            notes.append(f"paper preset at {h}x{w} skipped (slow on CPU; --paper-large runs it)")
+    acc = bf16_accuracy(10 if args.quick else 40)
+    notes.append(f"bf16 accuracy (small, {acc['train_steps']} fp32 steps on 128x256 sim): EPE fp32 "
+                 f"{acc['fp32']:.3f} px, bf16 {acc['bf16']:.3f} px, mean |diff| "
+                 f"{acc['mean_abs_diff_px']:.3f} px")
+    notes.append(f"load average at start {load0:.2f}, end {os.getloadavg()[0]:.2f} "
+                 f"(the CPU is shared: times are min over repeats)")
+    report("bench_network",
+           ["preset", "size", "variant", "forward_s", "fwd_cpu_s", "step_s", "step_cpu_s",
+            "fwd/sgbm", "step/sgbm", "params"],
+           rows, extra={"notes": notes, "bf16_accuracy": acc, "threads": args.threads,
+                        "time": time.strftime("%H:%M:%S")})
+    for n in notes:
+        print(n)
+
+
+if __name__ == "__main__":
+    main()
