@@ -65,18 +65,31 @@ def board_world_points(board: BoardSpec, rvec, tvec) -> np.ndarray:
 _CACHE: dict = {}
 
 
-def calibrated_collinear_rig(positions_mm: dict[str, float] | None = None, n_views: int = 12,
-                             size=(480, 270)):
-    """(rig, board, CalibrationResult) of a collinear raw sim rig calibrated from ``n_views``
-    rendered 9×6 checkerboard views; cached for the session (rendering dominates test time)."""
+def collinear_board_views(positions_mm: dict[str, float] | None = None, n_views: int = 12,
+                          seed: int = 0):
+    """(rig, board, detections, images, poses) of a 9×6 checkerboard (30 mm) in ``n_views``
+    random poses seen by a collinear raw sim rig; cached for the session (rendering dominates
+    the calibration tests' time)."""
     from calibration.board import parse_board
-    from calibration.pipeline import calibrate_rig
 
-    key = (tuple(sorted((positions_mm or {}).items())), n_views, tuple(size))
+    key = ("views", tuple(sorted((positions_mm or {}).items())), n_views, seed)
     if key not in _CACHE:
         board = parse_board("checkerboard:9x6:30")
         rig = collinear_rig(positions_mm)
-        dets, _, _ = board_views(rig.raw_cameras, board, n_views, seed=0)
+        dets, images, poses = board_views(rig.raw_cameras, board, n_views, seed=seed)
+        _CACHE[key] = (rig, board, dets, images, poses)
+    return _CACHE[key]
+
+
+def calibrated_collinear_rig(positions_mm: dict[str, float] | None = None, n_views: int = 12,
+                             size=(480, 270)):
+    """(rig, board, CalibrationResult) of a collinear raw sim rig calibrated from ``n_views``
+    rendered 9×6 checkerboard views; cached for the session."""
+    from calibration.pipeline import calibrate_rig
+
+    key = ("calib", tuple(sorted((positions_mm or {}).items())), n_views, tuple(size))
+    if key not in _CACHE:
+        rig, board, dets, _, _ = collinear_board_views(positions_mm, n_views)
         result = calibrate_rig(board, dets, {v: (RAW_W, RAW_H) for v in dets}, size)
         _CACHE[key] = (rig, board, result)
     return _CACHE[key]

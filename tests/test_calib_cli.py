@@ -16,7 +16,7 @@ from calibration.commands import calibrate as cmd
 from calibration.pipeline import calibrate_rig, detect_views
 from calibration.report import report_paths
 from rig.errors import ConfigError, DataError, RigdError
-from tests.calib_sim_helpers import board_views, collinear_rig
+from tests.calib_sim_helpers import collinear_board_views
 from tests.conftest import shared_data_dir
 
 
@@ -30,14 +30,11 @@ def _run(argv: list[str]) -> int:
 @pytest.fixture(scope="module")
 def sim_images(tmp_path_factory):
     """DIR/<view>/<frame>.png of 8 board views of a collinear raw sim triplet."""
-    from calibration.board import parse_board
-
-    rig = collinear_rig()
-    _, images, _ = board_views(rig.raw_cameras, parse_board("checkerboard:9x6:30"), 8, seed=11)
+    rig, _, _, images, _ = collinear_board_views()  # the session's renders, 8 of them
     root = tmp_path_factory.mktemp("calib_images")
     for v, frames in images.items():
         (root / v).mkdir()
-        for f, im in frames.items():
+        for f, im in sorted(frames.items())[:8]:
             cv2.imwrite(str(root / v / f"{f}.png"), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
     return root, rig
 
