@@ -124,3 +124,24 @@ def test_sgbm_recovers_a_known_shift_and_fills_holes():
     assert m["epe"] < 0.5 and m["bad1"] < 5.0
     holes = np.array([[0.0, 3.0, 0.0, 0.0, 5.0, 0.0]], np.float32)
     assert fill_invalid(holes).tolist() == [[3.0, 3.0, 3.0, 3.0, 5.0, 5.0]]
+
+
+@pytest.mark.slow
+def test_train_under_torchrun_uses_ddp_and_writes_one_checkpoint(scenes, tmp_path):
+    # two CPU processes (gloo) through torch's own launcher: the distributed path really runs
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("WORLD_SIZE", None)
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", "29517", "-m", "rig.cli", "train", "--data", str(scenes),
+           "--out", str(out), *TRAIN]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240,
+                         cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "batch 2×2" in res.stdout  # per-rank batch × world size
+    assert res.stdout.count("saved ") == 1  # rank 0 only
+    assert ckpt_mod.read_checkpoint(out / "last.pt")["trainer"]["step"] == 3
