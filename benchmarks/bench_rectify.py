@@ -12,7 +12,7 @@ Rows (same run, same maps, same frames):
 OpenCV runs on one thread by default (DESIGN: ~21 ms per 1080p remap on one core);
 ``--threads 0`` leaves OpenCV's default.
 
-    python -m benchmarks.bench_rectify [--quick] [--size 640x360] [--threads 1]
+    python -m benchmarks.bench_rectify [--quick] [--size 640x360] [--threads 1] [--repeats N]
 """
 
 from __future__ import annotations
@@ -56,11 +56,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="few repeats")
     ap.add_argument("--size", default="640x360", help="rectified working WxH")
     ap.add_argument("--threads", type=int, default=1, help="cv2.setNumThreads (0 = default)")
+    ap.add_argument("--repeats", type=int, default=None, help="interleaved rounds (default 30)")
     a = ap.parse_args(argv)
     if a.threads > 0:
         cv2.setNumThreads(a.threads)
     W, H = (int(x) for x in a.size.split("x"))
-    reps = 5 if a.quick else 30
+    reps = a.repeats or (5 if a.quick else 30)
     calib = _calibration((W, H))
     rng = np.random.default_rng(1)
     frames = {v: rng.integers(0, 256, (RAW[1], RAW[0], 3), dtype=np.uint8) for v in calib.views}

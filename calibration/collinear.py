@@ -187,9 +187,10 @@ def _rect_inside(cam, R_k, K0, rect) -> bool:
 
 
 def valid_rectangle(cam: CameraGeometry, R_k: np.ndarray, K0: np.ndarray):
-    """(x0, y0, x1, y1): an axis-aligned rectangle of the rectified plane (pixels of K0) whose
-    every point samples inside this camera's raw image (inner bounds of the mapped border,
-    then shrunk until the mapped-back rectangle edge lies inside the sensor)."""
+    """(x0, y0, x1, y1): the inner bounds, in the rectified plane (pixels of K0), of this
+    camera's raw image border mapped through undistortion and rotation — the innermost left,
+    top, right and bottom edge points. For strongly curved borders the rectangle can still poke
+    out at its corners; :func:`collinear_rectify` checks the mapped-back edges and shrinks it."""
     sides = {k: _to_rectified(cam, R_k, K0, p) for k, p in _border_points(*cam.image_size).items()}
     rect = [sides["left"][:, 0].max(), sides["top"][:, 1].max(),
             sides["right"][:, 0].min(), sides["bottom"][:, 1].min()]
