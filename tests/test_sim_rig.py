@@ -72,8 +72,10 @@ def test_raw_output_and_cameras():
         assert abs(cam.K[0, 0] / f0 - 1) <= 0.03
         angle = np.rad2deg(np.linalg.norm(cv2.Rodrigues(cam.R)[0]))
         assert 0.5 <= angle <= 1.0
-        offset_mm = 1000 * np.linalg.norm(cam.center_m - ideal.center_m)
-        assert 0.4 <= offset_mm <= 1.6
+        offset_mm = 1000 * (cam.center_m - ideal.center_m)
+        assert np.linalg.norm(offset_mm) <= 1.6
+        across = offset_mm[1:] if v in ("left", "right") else offset_mm
+        assert np.linalg.norm(across) <= 0.16  # centres held on the rig line
         assert np.any(cam.dist != 0) and abs(cam.dist[0]) <= 0.1
     # the raw views are filled with scene texture everywhere (no uncovered border)
     for v in mv.views:

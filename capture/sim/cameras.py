@@ -110,10 +110,19 @@ def _small_rotation(rng: np.random.Generator, lo_deg: float, hi_deg: float) -> n
     return R
 
 
+def _across_line_damping(view: str) -> np.ndarray:
+    """Per-axis factor on a raw centre offset: 1 along the view's rig line, 0.1 across it."""
+    if view in ("left", "right"):
+        return np.array([1.0, 0.1, 0.1])
+    if view in ("top", "bottom"):
+        return np.array([0.1, 1.0, 0.1])
+    return np.array([0.1, 0.1, 0.1])  # the center sits on every line of the rig
+
+
 def make_raw_cameras(cfg: SimConfig, rng: np.random.Generator) -> dict[str, SimCamera]:
     """The TRUE raw cameras: each with its own K (focal ±3 %, principal point off by up to
     ±15 px), distortion (k1 ∈ ±0.1, k2 ∈ ±0.05, small tangential and k3), a 0.5–1° rotation
-    error and a ~1 mm centre offset. These are what a calibration must recover."""
+    error and a ~1 mm centre offset along the rig line (≲ 0.15 mm across it). These are what a calibration must recover."""
     f0 = raw_focal_px(cfg)
     cams = {}
     for v in cfg.views:
@@ -129,6 +138,10 @@ def make_raw_cameras(cfg: SimConfig, rng: np.random.Generator) -> dict[str, SimC
         R = _small_rotation(rng, 0.5, 1.0)
         offset = rng.normal(size=3)
         offset *= rng.uniform(0.5e-3, 1.5e-3) / np.linalg.norm(offset)
+        # A rig plate or rail holds the centres on its line far better than it spaces them:
+        # keep the error across the line ten times smaller (≲ 0.15 mm), so that, as on a real
+        # rig, collinear rectification can align rows to a fraction of a pixel.
+        offset *= _across_line_damping(v)
         centre = nominal_centre(cfg, v) + offset
         cams[v] = SimCamera(v, K, dist, R, -R @ centre, cfg.raw_width, cfg.raw_height)
     return cams
