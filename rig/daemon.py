@@ -288,7 +288,6 @@ class Daemon:
 
     # -- running -------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> int:
-        t0 = time.monotonic()
         self.notifier.status("starting")
         try:
             self._setup()
@@ -298,6 +297,7 @@ class Daemon:
         self.pipeline.start(open_source=False)
         self.loop.start()
         self.notifier.ready(self._status_line())
+        t0 = time.monotonic()  # --duration counts from here: fine-tuning time, not start-up
         log.info("ready: fine-tuning on %s (%s)", self.cfg.name,
                  "recorded scenes" if self.opts.data_dir else self.cfg.kind)
         wd = self.notifier.watchdog_interval_s

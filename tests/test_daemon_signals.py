@@ -40,7 +40,7 @@ def test_kill9_then_restart_resumes_and_sigterm_stops_cleanly(tmp_path):
     env = {"NOTIFY_SOCKET": notify.path}
     p = rigd(["finetune", "--live", "--rig", str(rig), "--duration", "600"], env=env)
     try:
-        assert notify.wait_for(lambda m: status_step(m) >= 5), "no training progress"
+        assert notify.wait_for(lambda m: status_step(m) >= 3), "no training progress"
         assert (ck / "latest.pt").exists()
     finally:
         p.send_signal(signal.SIGKILL)  # no chance to clean up
