@@ -182,7 +182,9 @@ def resume(trainer, checkpoint_dir: Path, explicit: str | None, preset: str) -> 
             continue
         try:
             load_state(trainer, p)
-            return f"resumed from {p} at step {trainer.step_count}"
+            note = (f" (--checkpoint {explicit} not used: this folder's own run continues; pass "
+                    "another --checkpoint-dir to start from it)" if explicit else "")
+            return f"resumed from {p} at step {trainer.step_count}{note}"
         except DataError as e:
             log.warning("checkpoint %s is unusable (%s); trying the next one", p, e)
     if explicit:

@@ -132,3 +132,4 @@ def test_resume_order_and_fallbacks(tmp_path, monkeypatch):
     t3 = _trainer()
     msg = resume(t3, ck, str(tmp_path / "bad.pt"), "small")
     assert "last_good.pt" in msg and t3.step_count == 11
+    assert "--checkpoint" in msg and "not used" in msg  # and it says why the option was ignored

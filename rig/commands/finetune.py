@@ -37,8 +37,8 @@ def add_parser(sub) -> None:
     p.add_argument("--checkpoint-dir", help="where latest.pt / last_good.pt live "
                    "(default: finetune.checkpoint_dir of the rig file)")
     bound = p.add_mutually_exclusive_group()
-    bound.add_argument("--steps", type=int, help="stop after N training steps")
-    bound.add_argument("--duration", type=float, help="stop after S seconds")
+    bound.add_argument("--steps", type=int, help="stop after N training steps (of this run)")
+    bound.add_argument("--duration", type=float, help="stop after S seconds of fine-tuning")
     p.add_argument(
         "--rerun", nargs="+", metavar="SINK",
         help="save FILE.rrd | connect [URL] | serve | none (default: the rig file's rerun section)",
