@@ -106,6 +106,11 @@ def test_checkpoint_every_n_steps_and_at_stop(tmp_path, buffer):
     assert loop.stats.checkpoints == 2
     t2 = _trainer()
     assert "at step 3" in resume(t2, tmp_path / "ck", None, "small")
+    # the optimizer's moments came back too (Adam restarts badly from zero moments)
+    a, b = trainer.optimizer.state_dict()["state"], t2.optimizer.state_dict()["state"]
+    assert a and a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k]["exp_avg"], b[k]["exp_avg"]) and a[k]["step"] == b[k]["step"]
     s = loop.finish_summary()
     assert s["start"] is not None and s["end"] is not None and s["eval_scenes"] == 2
     assert all(np.isfinite(s["end"][k]) for k in ("epe", "bad2"))
