@@ -76,6 +76,11 @@ class NetPreset:
             raise ConfigError(
                 f"preset {self.name!r}: expected upsample 'cost' or 'disparity', got {self.upsample!r}"
             )
+        if self.hourglass_layers < 2 or self.n_hourglass < 1:
+            raise ConfigError(
+                f"preset {self.name!r}: expected hourglass_layers ≥ 2 (two halvings) and "
+                f"n_hourglass ≥ 1, got {self.hourglass_layers} and {self.n_hourglass}"
+            )
         if self.max_disp <= 0 or self.max_disp % 16:
             raise ConfigError(
                 f"preset {self.name!r}: expected max_disp a positive multiple of 16, "

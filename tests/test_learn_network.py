@@ -145,6 +145,8 @@ def test_presets():
         get_preset("huge")
     with pytest.raises(ConfigError, match="multiple of 16"):
         NetPreset(name="x", max_disp=20)
+    with pytest.raises(ConfigError, match="hourglass_layers"):
+        NetPreset(name="x", max_disp=64, hourglass_layers=1)
 
 
 def test_paper_preset_runs_on_a_tiny_input():
