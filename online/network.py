@@ -274,7 +274,7 @@ class MultiscopicNet(nn.Module):
 
     def __init__(self, preset: str | NetPreset = "small", channels_last: bool = True):
         """preset: a name in PRESETS or a NetPreset. channels_last: run the 3D part in
-        channels_last_3d memory format (oneDNN's fast path on CPU: 2–4× on this machine's
+        channels_last_3d memory format (oneDNN's fast path on CPU: ~2× on this machine's
         training step, same numbers up to float rounding; see benchmarks/bench_network.py)."""
         super().__init__()
         p = get_preset(preset)
