@@ -15,25 +15,29 @@ import sys
 from rig import __version__
 from rig.errors import RigdError
 
-# Order = order in `rigd --help`.
-COMMAND_MODULES = (
-    "rig.commands.capture",
-    "rig.commands.finetune",
-    "capture.commands.devices",
-    "capture.commands.rail",
-    "calibration.commands.calibrate",
-    "online.commands.train",
-    "online.commands.eval",
-    "online.commands.infer",
-)
+# Command name → module, in `rigd --help` order. Only the module of the command being run is
+# imported (the learner's pull in torch, seconds of start-up that `rigd devices` need not pay).
+COMMANDS = {
+    "capture": "rig.commands.capture",
+    "finetune": "rig.commands.finetune",
+    "devices": "capture.commands.devices",
+    "rail": "capture.commands.rail",
+    "calibrate": "calibration.commands.calibrate",
+    "train": "online.commands.train",
+    "eval": "online.commands.eval",
+    "infer": "online.commands.infer",
+}
+COMMAND_MODULES = tuple(COMMANDS.values())
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 log = logging.getLogger("rigd")
 
 
-def _load_commands() -> list:
+def _load_commands(only: str | None = None) -> list:
     modules = []
-    for name in COMMAND_MODULES:
+    for command, name in COMMANDS.items():
+        if only is not None and command != only:
+            continue
         try:
             modules.append(importlib.import_module(name))
         except ModuleNotFoundError as e:
@@ -44,7 +48,19 @@ def _load_commands() -> list:
     return modules
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_in(argv: list[str]) -> str | None:
+    """The subcommand named in ``argv`` (skipping global options), if it is a known one."""
+    it = iter(argv)
+    for a in it:
+        if a == "--log-level":
+            next(it, None)
+        elif not a.startswith("-"):
+            return a if a in COMMANDS else None
+    return None
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The full parser, or (``only``) one holding just that subcommand."""
     parser = argparse.ArgumentParser(
         prog="rigd",
         description="Multiscopic stereo rig daemon: capture, calibrate, fine-tune online, stream to Rerun.",
@@ -57,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="log verbosity (logs go to stderr, one line per event)",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in _load_commands():
+    for module in _load_commands(only):
         module.add_parser(sub)
     for cmd in sub.choices.values():
         # `rigd finetune --log-level debug` reads better than `rigd --log-level debug finetune`;
@@ -77,7 +93,11 @@ def setup_logging(level: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    if argv == ["--version"]:  # answered without importing any command
+        print(f"rigd {__version__}")
+        return 0
+    parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
     setup_logging(args.log_level)
     if not getattr(args, "func", None):

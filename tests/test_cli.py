@@ -1,0 +1,46 @@
+"""The `rigd` entry point: every command is registered, start-up stays light, errors are one line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from rig import __version__, cli
+
+
+def test_version_and_help(capsys):
+    assert cli.main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"rigd {__version__}"
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for name in cli.COMMANDS:
+        assert name in out
+
+
+def test_every_registered_module_defines_its_command():
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    assert sorted(sub.choices) == sorted(cli.COMMANDS)
+
+
+def test_one_command_does_not_import_the_learner():
+    code = "import sys; from rig import cli; cli.build_parser('devices'); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_command_found_after_global_options():
+    assert cli._command_in(["--log-level", "debug", "capture", "--out", "x"]) == "capture"
+    assert cli._command_in(["nonsense"]) is None
+
+
+def test_log_level_after_the_command(tmp_path, capsys):
+    parser = cli.build_parser("capture")
+    args = parser.parse_args(["capture", "--out", str(tmp_path), "--scenes", "1", "--log-level", "debug"])
+    assert args.log_level == "debug"
+    args = parser.parse_args(["--log-level", "warning", "capture", "--out", str(tmp_path), "--scenes", "1"])
+    assert args.log_level == "warning"
