@@ -358,10 +358,15 @@ def parse_rig(data: Any, base: Path | None = None) -> RigConfig:
     return cfg
 
 
+BUILTIN_SIM = Path(__file__).resolve().parent / "examples" / "sim.yaml"
+
+
 def load_rig(path: str | Path | None) -> RigConfig:
-    """Load a rig file; ``None`` gives the built-in simulated rig."""
+    """Load a rig file; ``None`` gives the built-in simulated rig (``rig/examples/sim.yaml``)."""
     if path is None:
-        return RigConfig(kind="sim", name="built-in sim")
+        cfg = load_rig(BUILTIN_SIM)
+        cfg.name = "built-in sim"
+        return cfg
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"rig file {str(p)!r} not found; pass an existing YAML file or omit --rig for the sim rig")

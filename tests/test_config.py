@@ -25,7 +25,9 @@ def test_examples_load(kind):
 
 def test_no_file_is_the_sim_rig():
     cfg = load_rig(None)
-    assert isinstance(cfg, RigConfig) and cfg.kind == "sim"
+    assert isinstance(cfg, RigConfig) and cfg.kind == "sim" and cfg.name == "built-in sim"
+    example = load_rig(EXAMPLES / "sim.yaml")
+    assert cfg.finetune == example.finetune and cfg.sim == example.sim  # one source of truth
 
 
 def _err(data) -> str:
