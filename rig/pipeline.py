@@ -29,6 +29,7 @@ import numpy as np
 from capture.multiview import Multiview
 from capture.ringbuffer import RingBuffer
 from capture.source import RigSource
+from rig.errors import DataError
 
 log = logging.getLogger("rigd.pipeline")
 
@@ -74,6 +75,7 @@ class StageStats:
     n_in: int = 0
     n_out: int = 0
     errors: int = 0
+    rejected: int = 0  # view sets the source refused as bad data (not a device fault)
     last_error: str = ""
     _times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=32))
 
@@ -221,6 +223,14 @@ class Pipeline:
                 log.info("pipeline: source has no more scenes")
                 self.finished.set()
                 return
+            except DataError as e:
+                # The devices are fine but this view set is not (e.g. the moving-eye rig saw
+                # the scene move, after its own retries): count it and go on, no reopen (which
+                # would re-handshake the rail for nothing).
+                st.rejected += 1
+                st.last_error = f"{type(e).__name__}: {e}"
+                log.warning("pipeline: view set rejected (%s)", e)
+                continue
             except Exception as e:
                 if self._stop.is_set():
                     return
@@ -334,6 +344,7 @@ class Pipeline:
             out[f"{name}_in"] = float(st.n_in)
             out[f"{name}_out"] = float(st.n_out)
             out[f"{name}_errors"] = float(st.errors)
+            out[f"{name}_rejected"] = float(st.rejected)
             out[f"{name}_rate"] = st.rate
         out["dropped_before_rectify"] = float(self._raw.dropped)
         out["dropped_before_buffer"] = float(self._rect.dropped)

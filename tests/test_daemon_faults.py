@@ -18,7 +18,7 @@ from capture.source import RigSource, SimSource
 from online.stream import StreamConfig, port_open, rerun_executable
 from rig.config import load_rig
 from rig.daemon import Daemon, DaemonOptions
-from rig.errors import DeviceError
+from rig.errors import DataError, DeviceError
 from rig.pipeline import Mailbox, Pipeline
 from rig.sdnotify import Notifier
 from tests.conftest import make_multiview
@@ -153,6 +153,36 @@ def test_slow_consumer_never_blocks_the_camera_reader():
     assert stats["capture_out"] == 200
     assert stats["dropped_before_record"] >= 150
     assert stats["record_out"] <= 1
+
+
+def test_rejected_view_set_is_counted_without_reopening_the_source():
+    """A DataError (e.g. the moving-eye rig saw the scene move) skips that set; no reopen."""
+
+    class Moving(RigSource):
+        n = 0
+        opens = 0
+
+        def open(self):
+            self.opens += 1
+
+        def close(self): pass
+
+        def capture(self):
+            self.n += 1
+            time.sleep(0.005)
+            if self.n % 3 == 0:
+                raise DataError("moving-eye rig: the scene moved during the sweep")
+            return make_multiview(24, 32, seed=self.n, seq=self.n)
+
+    src = Moving()
+    p = Pipeline(src, max_scenes=10)
+    p.start()
+    assert p.finished.wait(30)
+    stats = p.stats()
+    p.stop()
+    assert stats["capture_out"] == 10
+    assert stats["capture_rejected"] >= 4 and stats["capture_errors"] == 0
+    assert stats["source_reopens"] == 0 and src.opens == 1
 
 
 def test_sd_notify_abstract_socket_and_watchdog_interval():
