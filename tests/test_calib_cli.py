@@ -90,6 +90,17 @@ def test_collect_from_the_sim_rig_then_calibrate(tmp_path, capsys):
     cal = load_calibration(out, views=["left", "center", "right"], image_size=(960, 540))
     assert cal.rectified_size == (640, 360)
     assert cal.positions_m["right"] == pytest.approx(0.04, abs=2e-3)
+    # the rig with its calibration now records rectified scenes
+    rig_file.write_text(rig_file.read_text() + f"calibration: {out}\n")
+    from capture.recorder import find_scenes, read_scene
+    from rig.cli import main
+
+    scenes = tmp_path / "scenes"
+    assert main(["capture", "--rig", str(rig_file), "--out", str(scenes), "--scenes", "1", "--quiet"]) == 0
+    (scene,) = find_scenes(scenes)
+    mv = read_scene(scene)
+    assert mv.rectified and mv.size == (360, 640) and mv.calibration_id
+    assert mv.positions_m["right"] == pytest.approx(cal.positions_m["right"])
 
 
 def test_bad_input_gives_one_line_errors(sim_images, tmp_path):

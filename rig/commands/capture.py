@@ -60,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
     if args.rig is None:
         log.info("no --rig given: using the built-in simulated rig")
     writer = SceneWriter(args.out)
-    rectifier = _rectifier(cfg, args.raw)
     source = make_source(cfg)
+    rectifier = _rectifier(cfg, source, args.raw)
     if cfg.kind == "sim":
         source = PacedSource(source, cfg.sim.fps)  # a real rig's pace, not a spinning renderer
     notifier = Notifier.from_env()
@@ -115,9 +115,12 @@ def run(args: argparse.Namespace) -> int:
     return 1 if stuck else 0
 
 
-def _rectifier(cfg, raw: bool):
-    """The rectify stage for a raw source with a calibration; None where nothing is to be done."""
-    if raw or cfg.kind == "sim" and cfg.sim.output == "ideal":
+def _rectifier(cfg, source, raw: bool):
+    """The daemon's rectify stage, except that capture may record raw frames: with --raw, or
+    (with a warning) when a raw rig has no calibration yet — e.g. to collect data to calibrate."""
+    from rig.daemon import make_rectifier
+
+    if raw or source.rectified:
         return None
     if not cfg.calibration:
         log.warning(
@@ -126,7 +129,4 @@ def _rectifier(cfg, raw: bool):
             cfg.name,
         )
         return None
-    from calibration.calibfile import load_calibration
-    from calibration.rectify import Rectifier
-
-    return Rectifier(load_calibration(cfg.calibration))
+    return make_rectifier(cfg, source)
