@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,6 +44,7 @@ import yaml
 
 from calibration.collinear import CameraGeometry
 from calibration.views import rig_order
+from rig.atomic import atomic_write
 from rig.errors import DataError
 
 FORMAT = "rigd-calibration"
@@ -209,24 +209,7 @@ def save_calibration(cal: Calibration, path: str | Path) -> Path:
         cal.id, cal.date = new_identity(cal)
     if not p.parent.is_dir():
         raise DataError(f"calibration output {str(p)!r}: folder {str(p.parent)!r} does not exist")
-    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(dumps(cal))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    try:  # make the rename itself durable
-        fd = os.open(p.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
+    atomic_write(p, dumps(cal).encode("utf-8"))
     return p
 
 

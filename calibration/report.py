@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 from calibration.board import BoardDetection
 from calibration.calibfile import Calibration
 from calibration.collinear import _UNDISTORT_CRIT
+from rig.atomic import atomic_write
 
 
 @dataclass
@@ -144,15 +144,6 @@ def format_report(rep: QualityReport) -> str:
     return "\n".join(lines)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def report_paths(calib_path: str | Path) -> tuple[Path, Path, Path]:
     """(text, json, png) paths beside a calibration file ``X.yaml``: X.report.txt, …"""
     p = Path(calib_path)
@@ -165,13 +156,13 @@ def save_report(rep: QualityReport, calib_path: str | Path,
                 preview: np.ndarray | None = None) -> list[Path]:
     """Write the text and JSON report (and the preview PNG) beside the calibration file."""
     txt, js, png = report_paths(calib_path)
-    _atomic_write(txt, (format_report(rep) + "\n").encode())
-    _atomic_write(js, json.dumps(asdict(rep), indent=2, default=float).encode())
+    atomic_write(txt, (format_report(rep) + "\n").encode())
+    atomic_write(js, json.dumps(asdict(rep), indent=2, default=float).encode())
     written = [txt, js]
     if preview is not None:
         ok, buf = cv2.imencode(".png", cv2.cvtColor(preview, cv2.COLOR_RGB2BGR))
         if ok:
-            _atomic_write(png, buf.tobytes())
+            atomic_write(png, buf.tobytes())
             written.append(png)
     return written
 

@@ -29,6 +29,8 @@ import numpy as np
 
 from capture.multiview import Multiview, ordered_views
 from rig import __version__
+from rig.atomic import fsync_dir as _fsync_dir
+from rig.atomic import write_durably as _write_bytes
 from rig.errors import DataError
 
 META = "meta.json"
@@ -36,21 +38,6 @@ GT_NAME = "disparity.png"
 TMP_PREFIX = ".tmp-"
 PAPER_VIEWS = ("left", "center", "right")  # view0, view1, view2
 FORMAT_VERSION = 1
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_bytes(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def _png(image: np.ndarray) -> bytes:

@@ -8,13 +8,13 @@ can read it; a checkpoint is never trusted code):
 
 from __future__ import annotations
 
-import os
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
 from online.network import PRESETS, MultiscopicNet, NetPreset, get_preset
+from rig.atomic import atomic_write
 from rig.errors import DataError
 
 FORMAT = "rigd-checkpoint"
@@ -37,24 +37,7 @@ def save_checkpoint(path, trainer, extra: dict | None = None) -> None:
         "trainer": trainer.state_dict(),
         "extra": dict(extra or {}),
     }
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    try:
-        fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    atomic_write(path, lambda f: torch.save(payload, f))
 
 
 def read_checkpoint(path) -> dict:
