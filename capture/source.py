@@ -50,33 +50,42 @@ class RigSource(abc.ABC):
         self.close()
 
 
+def sim_config(cfg: RigConfig, **overrides):
+    """The sim rig's SimConfig for a rig file (``overrides`` replace fields, e.g. output="raw")."""
+    from capture.sim import SimConfig
+
+    s = cfg.sim
+    fields = dict(
+        width=cfg.rectify.width,
+        height=cfg.rectify.height,
+        views=tuple(s.views),
+        baseline_m=s.baseline_m,
+        focal_px=s.focal_px,
+        fps=s.fps,
+        output=s.output,
+        seed=s.seed,
+        min_depth_m=s.min_depth_m,
+        max_depth_m=s.max_depth_m,
+        n_surfaces=s.n_surfaces,
+        drift_m_per_s=s.drift_m_per_s,
+        relayout_every=s.relayout_every,
+        raw_width=s.raw_width,
+        raw_height=s.raw_height,
+        supersample=s.supersample,
+    )
+    fields.update(overrides)
+    return SimConfig(**fields)
+
+
 class SimSource(RigSource):
     """The built-in simulated rig behind the RigSource interface."""
 
     kind = "sim"
 
     def __init__(self, cfg: RigConfig):
-        from capture.sim import SimConfig, SimRig
+        from capture.sim import SimRig
 
-        s = cfg.sim
-        self._sim_cfg = SimConfig(
-            width=cfg.rectify.width,
-            height=cfg.rectify.height,
-            views=tuple(s.views),
-            baseline_m=s.baseline_m,
-            focal_px=s.focal_px,
-            fps=s.fps,
-            output=s.output,
-            seed=s.seed,
-            min_depth_m=s.min_depth_m,
-            max_depth_m=s.max_depth_m,
-            n_surfaces=s.n_surfaces,
-            drift_m_per_s=s.drift_m_per_s,
-            relayout_every=s.relayout_every,
-            raw_width=s.raw_width,
-            raw_height=s.raw_height,
-            supersample=s.supersample,
-        )
+        self._sim_cfg = sim_config(cfg)
         self._rig_cls = SimRig
         self.rig = None
         self.captured = 0

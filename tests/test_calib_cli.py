@@ -179,7 +179,7 @@ def test_collect_sim_source_has_the_rig_sources_raw_cameras():
     from capture.source import SimSource
     from rig.config import parse_rig
 
-    cfg = parse_rig({"kind": "sim", "sim": {"output": "raw", "seed": 4}})
+    cfg = parse_rig({"kind": "sim", "sim": {"output": "raw", "seed": 4, "raw_width": 480, "raw_height": 270}})
     rig_src, board_src = SimSource(cfg), SimBoardSource(cfg, parse_board("checkerboard:9x6:30"))
     rig_src.open()
     board_src.open()

@@ -42,12 +42,12 @@ class SimBoardSource(RigSource):
     kind = "sim"
 
     def __init__(self, cfg, board: BoardSpec, seed: int | None = None):
-        from capture.sim import SimConfig, SimRig
+        from capture.sim import SimRig
+        from capture.source import sim_config
 
         s = cfg.sim
-        self._sim_cfg = SimConfig(width=cfg.rectify.width, height=cfg.rectify.height,
-                                  views=tuple(s.views), baseline_m=s.baseline_m,
-                                  focal_px=s.focal_px, output="raw", seed=s.seed, n_surfaces=0)
+        # The same raw cameras as the rig's SimSource (all camera fields from the rig file).
+        self._sim_cfg = sim_config(cfg, output="raw", n_surfaces=0)
         self._rig_cls = SimRig
         self.board = board
         self.seed = s.seed if seed is None else seed
