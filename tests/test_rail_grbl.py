@@ -62,7 +62,9 @@ def test_silent_board_gets_soft_reset_then_moves_and_waits_for_idle(sim):
 
 def test_banner_on_open_needs_no_reset_and_garbage_before_it_is_ignored():
     with GrblSim(banner_on_open=True, boot_noise=b"\x00\xf0\x8c junk\r\nok\r\n") as sim:
-        rail = GrblRail(cfg_for(sim.port), banner_timeout_s=1.0, reply_timeout_s=0.3, poll_s=0.01)
+        # The production wait (2.5 s): on a loaded CI machine the simulator's open detection
+        # plus its 0.1 s boot delay has been seen to exceed a 1 s wait, and a reset followed.
+        rail = GrblRail(cfg_for(sim.port), banner_timeout_s=2.5, reply_timeout_s=0.3, poll_s=0.01)
         with rail:
             assert sim.resets == 0 and rail.banner.startswith("Grbl 1.1")
             # the stray 'ok' before the banner was not taken as the answer to a command
