@@ -71,17 +71,33 @@ ABLATION = [
 
 
 @dataclass(frozen=True)
+class Scale:
+    """One sim test set's image size and network disparity range (the rig at a scale)."""
+
+    width: int
+    height: int
+    focal_px: float
+    max_disp: int  # the networks' and SGBM's search range at this scale
+    scenes: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.width}x{self.height}"
+
+
+@dataclass(frozen=True)
 class Budget:
     """Everything that sets how much work a run does (sizes px, steps, learning rates)."""
 
-    test_scenes: int = 20
-    width: int = 640
-    height: int = 480
-    focal_px: float = 560.0
-    ablation_steps: int = 60
-    ablation_batch: int = 2
-    crop: tuple[int, int] = (128, 256)  # (H, W)
-    lr: float = 5e-4
+    # the sim rig at full size (640×480, focal 560 px: disparities ≈ 3–45 px) and at quarter
+    # scale (160×120, focal 140 px: ≈ 0.7–11 px), where the ablation trains and is scored
+    full: Scale = Scale(640, 480, 560.0, 64, 8)
+    small: Scale = Scale(160, 120, 140.0, 16, 20)
+    ablation_steps: int = 200
+    ablation_batch: int = 4
+    ablation_crop: tuple[int, int] = (96, 160)  # (H, W)
+    lr: float = 1e-3
+    crop: tuple[int, int] = (128, 256)  # (H, W) of online fine-tuning (Middlebury, live)
     mb_steps: int = 30
     mb_batch: int = 1
     mb_lr: float = 1e-4  # the daemon's default (rig.config.FinetuneConfig.lr)
@@ -90,14 +106,15 @@ class Budget:
     live_batch: int = 1
     live_eval_every: int = 5
     live_relayout: int = 30
-    max_disp: int = 64  # SGBM's range; the network's is its preset's
+    max_disp: int = 64  # SGBM's range on Middlebury
     train_scenes: int = 0  # quick mode: recorded here when --train-data is not given
 
 
 FULL = Budget()
-QUICK = Budget(test_scenes=2, width=160, height=96, focal_px=140.0, ablation_steps=1,
-               ablation_batch=1, crop=(64, 128), mb_steps=1, mb_scenes=1, live_steps=2,
-               live_eval_every=1, live_relayout=1, max_disp=32, train_scenes=2)
+QUICK = Budget(full=Scale(160, 96, 140.0, 16, 2), small=Scale(160, 96, 140.0, 16, 2),
+               ablation_steps=1, ablation_batch=1, ablation_crop=(64, 128), crop=(64, 128),
+               mb_steps=1, mb_scenes=1, live_steps=2, live_eval_every=1, live_relayout=1,
+               max_disp=32, train_scenes=2)
 
 
 # ---------------------------------------------------------------------------- data
@@ -122,12 +139,15 @@ def _rgb_u8(t: torch.Tensor) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- predictors
 
-def net_predictor(path: Path):
-    net = load_network(path, "cpu")
+def net_predictor(path: Path, max_disp: int | None = None):
+    """Center–right disparity of a checkpoint (its own max disparity unless ``max_disp``)."""
+    net = load_network(path, "cpu", max_disp=max_disp)
 
     def predict(mv: Multiview) -> np.ndarray:
         item = multiview_to_item(mv, ["center", "right"])
-        with torch.no_grad():
+        # bf16 autocast as the trainer and daemon run it on CPU (6× faster here; the learner's
+        # benchmark measured 0.01 px mean difference to fp32)
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
             d, _ = match(net, item["images"]["center"][None], item["images"]["right"][None], "right")
         return d[0, 0].float().numpy()
 
@@ -175,12 +195,14 @@ def train_variant(mode: str, train_data: Path, out: Path, b: Budget, threads: in
     ckpt = out / "last.pt"
     done = out / "DONE.json"
     want = {"mode": mode, "steps": b.ablation_steps, "batch": b.ablation_batch,
-            "crop": list(b.crop), "lr": b.lr, "data": str(train_data)}
+            "crop": list(b.ablation_crop), "lr": b.lr, "max_disp": b.small.max_disp,
+            "data": str(train_data)}
     if ckpt.is_file() and done.is_file() and json.loads(done.read_text()) == want:
         return ckpt
     argv = ["train", "--data", str(train_data), "--preset", "small", "--mode", mode,
             "--steps", str(b.ablation_steps), "--batch", str(b.ablation_batch),
-            "--crop", str(b.crop[0]), str(b.crop[1]), "--lr", str(b.lr), "--seed", "0",
+            "--crop", str(b.ablation_crop[0]), str(b.ablation_crop[1]), "--lr", str(b.lr),
+            "--max-disp", str(b.small.max_disp), "--seed", "0",
             "--out", str(out), "--log-every", "10", "--checkpoint-every", "1000000",
             "--workers", "0", "--threads", str(threads)]
     print(f"[ablation] rigd {' '.join(argv)}", flush=True)
@@ -221,12 +243,15 @@ def section_ablation(ctx) -> dict:
     rows = {}
     for label, mode in ABLATION:
         ckpt = train_variant(mode, ctx.train_data, ctx.work / "ablation" / mode, b, ctx.threads)
-        res = score(net_predictor(ckpt), ctx.test_scenes)
+        res = score(net_predictor(ckpt), ctx.test_scenes(b.small))
         rows[mode] = {"label": label, "checkpoint": str(ckpt), **res}
         m = res["mean"]
         print(f"[ablation] {label:<28} EPE {m['epe']:.3f}  D1 {m['d1']:.2f}  "
               f"D1-occ {m.get('d1_occ', float('nan')):.2f}", flush=True)
-    out = {"budget": {k: getattr(b, k) for k in ("ablation_steps", "ablation_batch", "crop", "lr")},
+    sg = score(sgbm_predictor(b.small.max_disp), ctx.test_scenes(b.small))
+    out = {"budget": {k: getattr(b, k) for k in ("ablation_steps", "ablation_batch",
+                                                 "ablation_crop", "lr")},
+           "scale": asdict(b.small), "sgbm": sg,
            "train_data": str(ctx.train_data), "train_scenes": len(find_scenes(ctx.train_data)),
            "test_seed": TEST_SEED, "variants": rows}
     ctx.write_json("ablation", out)
@@ -235,6 +260,9 @@ def section_ablation(ctx) -> dict:
         m = r["mean"]
         lines.append(f"| {r['label']} | {m['epe']:.2f} | {m['d1']:.2f} | "
                      f"{m.get('d1_occ', float('nan')):.2f} | {m['bad2']:.2f} |")
+    m = sg["mean"]
+    lines.append(f"| *StereoSGBM (reference)* | {m['epe']:.2f} | {m['d1']:.2f} | "
+                 f"{m.get('d1_occ', float('nan')):.2f} | {m['bad2']:.2f} |")
     ctx.table("ablation", lines)
     plotting.bar_chart(ctx.fig("ablation.png"), [r["label"].replace("uncertainty-aware", "unc.")
                                                  for r in rows.values()],
@@ -247,44 +275,54 @@ def section_ablation(ctx) -> dict:
 
 
 def section_sim(ctx) -> dict:
+    """The held-out test set at both scales (the ablation's variants were trained at the small
+    one; the default weights' curriculum ends at the full one)."""
     b = ctx.budget
-    scenes = ctx.test_scenes
-    gts = np.concatenate([gt_right(mv)[gt_right(mv) > 0] for mv in scenes])
-    methods = {}
-    if ctx.weights is not None:
-        methods["ours (default weights)"] = net_predictor(ctx.weights)
-    for label, mode in (("ours, ablation budget (full loss)", "full"),
-                        ("stereo-only self-supervised (2 images; Godard row)", "2-images")):
-        ck = ctx.work / "ablation" / mode / "last.pt"
-        if ck.is_file():
-            methods[label] = net_predictor(ck)
-    methods["StereoSGBM"] = sgbm_predictor(b.max_disp)
-    methods["constant (median true disparity)"] = constant_predictor(float(np.median(gts)))
-    results = {}
-    for name, fn in methods.items():
-        results[name] = score(fn, scenes)
-        m = results[name]["mean"]
-        print(f"[sim] {name:<52} EPE {m['epe']:.3f}  Bad-2 {m['bad2']:.2f}", flush=True)
-    out = {"test_seed": TEST_SEED, "scenes": len(scenes), "size": [b.width, b.height],
-           "weights": str(ctx.weights) if ctx.weights else None, "methods": results}
+    out = {"test_seed": TEST_SEED, "weights": str(ctx.weights) if ctx.weights else None,
+           "scales": {}}
+    lines = ["| test set | method | EPE px | Bad-0.5 % | Bad-1 % | Bad-2 % | D1-all % | s / pair |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    scales = [b.full] if b.full == b.small else [b.full, b.small]
+    for sc in scales:
+        scenes = ctx.test_scenes(sc)
+        gts = np.concatenate([gt_right(mv)[gt_right(mv) > 0] for mv in scenes])
+        methods = {}
+        if ctx.weights is not None:
+            methods["ours (default weights)"] = net_predictor(ctx.weights)
+        # The ablation's variants are scored where they were trained (their max disparity fits
+        # that scale only: the uncertainty head's weights are shaped by max_disp / 4).
+        for label, mode in (("ours, ablation budget (full loss)", "full"),
+                            ("stereo-only self-supervised (2 images; Godard row), ablation budget",
+                             "2-images")):
+            ck = ctx.work / "ablation" / mode / "last.pt"
+            if ck.is_file() and sc == b.small:
+                methods[label] = net_predictor(ck)
+        methods["StereoSGBM"] = sgbm_predictor(sc.max_disp)
+        methods["constant (median true disparity)"] = constant_predictor(float(np.median(gts)))
+        results = {}
+        for name, fn in methods.items():
+            results[name] = score(fn, scenes)
+            m = results[name]["mean"]
+            print(f"[sim {sc.name}] {name:<52} EPE {m['epe']:.3f}  Bad-2 {m['bad2']:.2f}",
+                  flush=True)
+            lines.append(f"| {sc.name} ({len(scenes)} scenes) | {name} | {m['epe']:.2f} | "
+                         f"{m['bad0.5']:.2f} | {m['bad1']:.2f} | {m['bad2']:.2f} | {m['d1']:.2f} | "
+                         f"{m['time_s']:.2f} |")
+        out["scales"][sc.name] = {"scale": asdict(sc), "methods": results}
+        # qualitative figure: the first test scene
+        mv = scenes[0]
+        vmax = float(gt_right(mv).max()) or 1.0
+        row = [("center view", mv.images["center"][..., ::-1].copy()),
+               ("ground truth", plotting.colorize(gt_right(mv), vmax))]
+        for name, fn in methods.items():
+            if not name.startswith("constant"):
+                row.append((name.split(" (")[0].split(",")[0]
+                            + (" (2 images)" if "Godard" in name else ""),
+                            plotting.colorize(fn(mv), vmax)))
+        plotting.image_grid(ctx.fig(f"sim_example_{sc.name}.png"), [row[:3], row[3:]],
+                            tile_w=240)
     ctx.write_json("sim_test", out)
-    lines = ["| method | EPE px | Bad-0.5 % | Bad-1 % | Bad-2 % | D1-all % | s / pair |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
-    for name, r in results.items():
-        m = r["mean"]
-        lines.append(f"| {name} | {m['epe']:.2f} | {m['bad0.5']:.2f} | {m['bad1']:.2f} | "
-                     f"{m['bad2']:.2f} | {m['d1']:.2f} | {m['time_s']:.2f} |")
     ctx.table("sim", lines)
-    # qualitative figure: the first test scene
-    mv = scenes[0]
-    vmax = float(gt_right(mv).max()) or 1.0
-    row = [("center view", mv.images["center"][..., ::-1].copy()),
-           ("ground truth", plotting.colorize(gt_right(mv), vmax))]
-    for name, fn in methods.items():
-        if name.startswith("constant"):
-            continue
-        row.append((name.split(" (")[0].split(",")[0], plotting.colorize(fn(mv), vmax)))
-    plotting.image_grid(ctx.fig("sim_example.png"), [row[:3], row[3:]], tile_w=240)
     return out
 
 
@@ -367,7 +405,8 @@ def section_live(ctx) -> dict:
     if ctx.weights is None:
         print("[live] skipped: no default weights", flush=True)
         return {}
-    rig = SimRig(SimConfig(width=b.width, height=b.height, focal_px=b.focal_px, seed=LIVE_SEED,
+    rig = SimRig(SimConfig(width=b.full.width, height=b.full.height, focal_px=b.full.focal_px,
+                           seed=LIVE_SEED,
                            relayout_every=b.live_relayout))
     frozen = net_predictor(ctx.weights)
     trainer = trainer_from(ctx.weights, b, b.mb_lr, b.live_batch)
@@ -463,7 +502,7 @@ class Context:
         self.weights = w if w.is_file() else None
         self.work.mkdir(parents=True, exist_ok=True)
         self._tables: dict[str, list[str]] = {}
-        self._test: list[Multiview] | None = None
+        self._test: dict[str, list[Multiview]] = {}
         self.train_data = Path(args.train_data) if args.train_data else None
         self.need_train = "ablation" in args.sections
         if self.train_data is None and self.need_train:
@@ -471,17 +510,17 @@ class Context:
                 raise DataError("make_results: expected --train-data DIR (sim training scenes, "
                                 "e.g. from `rigd capture --rig benchmarks/rigs/sim-train.yaml`)")
             self.train_data = self.work / "train"
-            record_sim_scenes(self.train_data, 1, budget.train_scenes, budget.width,
-                              budget.height, budget.focal_px)
+            sc = budget.small
+            record_sim_scenes(self.train_data, 1, budget.train_scenes, sc.width, sc.height,
+                              sc.focal_px)
 
-    @property
-    def test_scenes(self) -> list[Multiview]:
-        if self._test is None:
-            b = self.budget
-            paths = record_sim_scenes(self.work / f"test-{TEST_SEED}-{b.width}x{b.height}",
-                                      TEST_SEED, b.test_scenes, b.width, b.height, b.focal_px)
-            self._test = [read_scene(p) for p in paths]
-        return self._test
+    def test_scenes(self, sc: Scale) -> list[Multiview]:
+        """The held-out sim scenes at scale ``sc`` (recorded into WORK on first use)."""
+        if sc.name not in self._test:
+            paths = record_sim_scenes(self.work / f"test-{TEST_SEED}-{sc.name}", TEST_SEED,
+                                      sc.scenes, sc.width, sc.height, sc.focal_px)
+            self._test[sc.name] = [read_scene(p) for p in paths]
+        return self._test[sc.name]
 
     def write_json(self, name: str, data: dict) -> Path:
         p = self.out / "results" / f"{name}.json"

@@ -33,8 +33,8 @@ def test_quick_sim_section_writes_finite_metrics_and_sgbm_beats_a_constant(tmp_p
                             "--out", str(out)])
     assert rc == 0
     data = json.loads((out / "results" / "sim_test.json").read_text())
-    assert data["scenes"] == 2 and data["test_seed"] == make_results.TEST_SEED
-    methods = data["methods"]
+    assert data["test_seed"] == make_results.TEST_SEED and list(data["scales"]) == ["160x96"]
+    methods = data["scales"]["160x96"]["methods"]
     assert "StereoSGBM" in methods and "constant (median true disparity)" in methods
     for name, r in methods.items():
         assert len(r["scenes"]) == 2, name
@@ -47,7 +47,7 @@ def test_quick_sim_section_writes_finite_metrics_and_sgbm_beats_a_constant(tmp_p
     md = (out / "RESULTS.md").read_text()
     assert "old table" not in md and "| StereoSGBM |" in md
     assert md.startswith("intro stays\n") and md.endswith("closing prose stays\n")
-    fig = cv2.imread(str(out / "figures" / "sim_example.png"))
+    fig = cv2.imread(str(out / "figures" / "sim_example_160x96.png"))
     assert fig is not None and fig.shape[0] > 100 and fig.std() > 10  # drawn, not blank
 
 
