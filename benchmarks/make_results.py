@@ -60,7 +60,7 @@ from rig.errors import DataError
 ROOT = Path(__file__).resolve().parent.parent
 TEST_SEED = 9001  # the held-out sim test set; training scenes use other seeds (sim-train.yaml: 1)
 LIVE_SEED = 9301
-SECTIONS = ("ablation", "sim", "middlebury", "live", "curve")
+SECTIONS = ("ablation", "sim", "middlebury", "live", "curve", "bench")
 ABLATION = [
     ("2 images", "2-images"),
     ("3 images, no cross", "3-no-cross"),
@@ -470,22 +470,91 @@ def parse_train_log(text: str) -> dict:
 
 
 def section_curve(ctx) -> dict:
+    """Training curve of the default weights: docs/results/train_small.json, refreshed from the
+    ``rigd train`` logs given as ``--train-log LABEL=PATH`` (one per curriculum stage)."""
     path = ctx.out / "results" / "train_small.json"
     if ctx.train_log:
-        data = json.loads(path.read_text()) if path.is_file() else {}
-        data.update(parse_train_log(Path(ctx.train_log).read_text()))
-        ctx.write_json("train_small", data)
+        stages = []
+        for spec in ctx.train_log:
+            label, _, log_path = spec.partition("=")
+            stages.append({"label": label, **parse_train_log(Path(log_path).read_text())})
+        ctx.write_json("train_small", {"stages": stages})
     if not path.is_file():
         print(f"[curve] skipped: no {path}", flush=True)
         return {}
     data = json.loads(path.read_text())
-    if not data.get("step"):
+    stages = [st for st in data.get("stages", []) if st["step"]]
+    if not stages:
         return data
-    series = {"total": (data["step"], data["total"]), "photometric": (data["step"], data["photo"])}
+    series = {}
+    for st in stages:
+        series[f"{st['label']}: total"] = (st["step"], st["total"])
+    for st in stages:
+        series[f"{st['label']}: photometric"] = (st["step"], st["photo"])
     plotting.line_chart(ctx.fig("train_curve_small.png"), series,
                         "Default weights (small): self-supervised training loss",
-                        "optimizer step", "loss")
+                        "optimizer step", "loss", size=(820, 440))
+    lines = ["| stage | steps | first / last total loss | first / last photometric | samples/s |",
+             "|---|---:|---:|---:|---:|"]
+    for st in stages:
+        lines.append(f"| {st['label']} | {int(st['step'][0])}–{int(st['step'][-1])} | "
+                     f"{st['total'][0]:.3f} / {st['total'][-1]:.3f} | "
+                     f"{st['photo'][0]:.3f} / {st['photo'][-1]:.3f} | "
+                     f"{st['samples_per_s'][-1]:.2f} |")
+    ctx.table("curve", lines)
     return data
+
+
+def section_bench(ctx) -> dict:
+    """Summary table of the speed benchmarks from their JSON (benchmarks/results/, written by
+    each ``python -m benchmarks.bench_*``; this does not rerun them)."""
+    res = ROOT / "benchmarks" / "results"
+
+    def load(name):
+        p = res / f"{name}.json"
+        return json.loads(p.read_text()) if p.is_file() else None
+
+    lines = ["| benchmark | measure | value | baseline (same run) | ratio |", "|---|---|---:|---:|---:|"]
+    pipe = load("bench_pipeline")
+    if pipe:
+        live, bare = pipe["pipeline"], pipe["bare"]
+        lines.append(f"| bench_pipeline | 3×1080p MJPG → rectify {pipe['working_size'][0]}×"
+                     f"{pipe['working_size'][1]} → buffer, sets/s | {live['sets_per_s']:.1f} | "
+                     f"bare read + remap {bare['sets_per_s']:.1f} | "
+                     f"{live['sets_per_s'] / bare['sets_per_s']:.2f} |")
+        total = live["cpu_ms_per_set"]["process total"]
+        lines.append(f"| bench_pipeline | CPU ms per set (whole process) | {total:.0f} | "
+                     f"bare {bare['cpu_ms_per_set']:.0f} | {total / bare['cpu_ms_per_set']:.2f} |")
+        for k, v in live["cpu_ms_per_set"].items():
+            if k != "process total":
+                lines.append(f"| bench_pipeline | CPU ms per set: {k} | {v:.1f} | | |")
+    net = load("bench_network")
+    if net:
+        sgbm = {r["size"]: r["forward_s"] for r in net["rows"] if r["preset"] == "sgbm"}
+        for r in net["rows"]:
+            if r["preset"] != "sgbm" and r["variant"] == "bf16+cl3d":
+                lines.append(f"| bench_network | {r['preset']} {r['size']} forward / train step s "
+                             f"(bf16) | {r['forward_s']:.2f} / {r['step_s']:.2f} | SGBM "
+                             f"{sgbm.get(r['size'], float('nan')):.2f} | {r['fwd/sgbm']:.1f} / "
+                             f"{r['step/sgbm']:.1f} |")
+    ll = load("bench_live_loop")
+    if ll:
+        rows = {r["run"].split(" ")[0]: r for r in ll["rows"]}
+        iso, lv = rows.get("isolated"), rows.get("live")
+        if iso and lv:
+            lines.append(f"| bench_live_loop | fine-tuning steps/s (batch {lv['batch']}, crop "
+                         f"{lv['crop']}) | {lv['steps/s']:.3f} | isolated {iso['steps/s']:.3f} | "
+                         f"{lv['ratio vs isolated']:.2f} |")
+            lines.append(f"| bench_live_loop | inference s / grab→Rerun log s / capture fps | "
+                         f"{iso['inference s']:.2f} / {lv['grab→log median s']:.2f} / "
+                         f"{lv['capture fps']} | | |")
+    rect = load("bench_rectify")
+    if rect:
+        lines.append(f"| bench_rectify | rectify stage / bare remap (3×1080p) | "
+                     f"{rect['rows'][1]['median ms']:.1f} ms | {rect['rows'][0]['median ms']:.1f} ms "
+                     f"| {rect['stage_over_bare']:.2f} |")
+    ctx.table("bench", lines)
+    return {}
 
 
 # ---------------------------------------------------------------------------- plumbing
@@ -577,7 +646,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", default=None, help="default weights (online/weights/small.pt)")
     ap.add_argument("--work", default="/tmp/rigd-results", help="cache: test scenes, checkpoints")
     ap.add_argument("--out", default=str(ROOT / "docs"), help="folder with RESULTS.md")
-    ap.add_argument("--train-log", default=None, help="rigd train log of the default weights")
+    ap.add_argument("--train-log", action="append", default=None, metavar="LABEL=PATH",
+                    help="rigd train log of a default-weights stage (repeatable, in order)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
