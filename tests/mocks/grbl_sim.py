@@ -137,8 +137,10 @@ class GrblSim:
         self.client_open = True
         self.opens += 1
         if self.banner_on_open:
-            # The bootloader delay of a real board; also lets pyserial finish flushing its input.
-            time.sleep(0.1)
+            # The bootloader delay of a real board (0.5–2 s on an Arduino). It must also outlast
+            # pyserial's open, which flushes the input buffer at its end: with 0.1 s a loaded
+            # machine flushed the banner away now and then.
+            time.sleep(0.5)
             self._boot()
 
     def _boot(self) -> None:
