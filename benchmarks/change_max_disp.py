@@ -7,12 +7,14 @@ is independent of it. This copies them all, re-initialises only the uncertainty 
 network of the new range has it) and drops the optimizer state (Adam's moments of that head
 would not fit). Used by the default weights' curriculum (online/weights/README.md).
 
-    python -m benchmarks.change_max_disp IN.pt OUT.pt --max-disp 64
+    python -m benchmarks.change_max_disp IN.pt OUT.pt --max-disp 64 [--no-optimizer]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 import torch
 
@@ -20,9 +22,11 @@ from online.checkpoint import read_checkpoint, save_checkpoint
 from online.trainer import TrainConfig, Trainer
 
 
-def change_max_disp(src, dst, max_disp: int, seed: int = 0) -> list[str]:
+def change_max_disp(src, dst, max_disp: int, seed: int = 0, optimizer: bool = True) -> list[str]:
     """Write ``dst``: ``src``'s weights in a net with ``max_disp``. Returns the names of the
-    re-initialised tensors (those whose shape changed)."""
+    re-initialised tensors (those whose shape changed). ``optimizer=False`` leaves the
+    optimizer state out entirely: Adam's saved param groups carry a learning rate, which would
+    override the lr of a run that loads the file (the daemon's fine-tuning, say)."""
     payload = read_checkpoint(src)
     cfg = TrainConfig.from_dict(payload["config"])
     cfg.max_disp = max_disp
@@ -41,6 +45,13 @@ def change_max_disp(src, dst, max_disp: int, seed: int = 0) -> list[str]:
     extra["max_disp_changed_from"] = payload["preset_fields"].get("max_disp")
     extra["reinitialised"] = reinit
     save_checkpoint(dst, trainer, extra=extra)
+    if not optimizer:
+        payload = torch.load(dst, map_location="cpu", weights_only=True)
+        payload["trainer"].pop("optimizer", None)
+        payload["extra"]["note"] = "no optimizer state: a run starting here uses its own lr"
+        tmp = Path(dst).with_name(f".{Path(dst).name}.tmp-{os.getpid()}")
+        torch.save(payload, tmp)
+        os.replace(tmp, dst)
     return reinit
 
 
@@ -49,8 +60,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("src")
     ap.add_argument("dst")
     ap.add_argument("--max-disp", type=int, required=True)
+    ap.add_argument("--no-optimizer", action="store_true",
+                    help="leave Adam's state out (for shipped default weights)")
     a = ap.parse_args(argv)
-    reinit = change_max_disp(a.src, a.dst, a.max_disp)
+    reinit = change_max_disp(a.src, a.dst, a.max_disp, optimizer=not a.no_optimizer)
     print(f"wrote {a.dst} (max disp {a.max_disp}); re-initialised: {', '.join(reinit) or 'none'}")
 
 

@@ -233,6 +233,9 @@ def trainer_from(weights: Path, b: Budget, lr: float, batch: int) -> Trainer:
     t = Trainer(TrainConfig(preset="small", lr=lr, batch=batch, crop=b.crop,
                             loss=LossConfig(mode="full")), device="cpu")
     load_checkpoint(weights, t)
+    # a checkpoint's Adam state carries its own learning rate: use the one asked for
+    for g in t.optimizer.param_groups:
+        g["lr"] = lr
     return t
 
 
