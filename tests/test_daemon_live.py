@@ -39,11 +39,15 @@ def live_run(tmp_path_factory):
 def test_run_succeeds_and_reports_how_the_error_moved(live_run):
     assert live_run["rc"] == 0, live_run["err"][-2000:]
     s = live_run["summary"]
-    assert s["steps_run"] == STEPS and s["end_step"] == STEPS and s["skipped_steps"] == 0
+    # the run starts from the shipped default weights (online/weights/small.pt) when present
+    start = s["end_step"] - s["steps_run"]
+    assert s["steps_run"] == STEPS and s["skipped_steps"] == 0
     assert s["start"] is not None and s["end"] is not None and s["eval_scenes"] >= 1
     line = f"EPE {s['start']['epe']:.3f} → {s['end']['epe']:.3f} px"
     assert line in live_run["out"]
-    assert "fresh initialisation" in live_run["out"]  # no weights shipped here: it says so
+    # it says where it started: fresh weights at step 0, else the default weights' own step
+    assert ("fresh initialisation" in live_run["out"]) == (start == 0)
+    assert ("started from the default weights" in live_run["out"]) == (start > 0)
     assert "bytes preallocated" in live_run["err"]
 
 
@@ -79,8 +83,9 @@ def test_logged_values_are_what_the_loop_computed(live_run):
         assert v == pytest.approx(live[step][0], rel=1e-6)
         assert bad2[step] == pytest.approx(live[step][1], rel=1e-6)
     losses = rec.scalars("/loss/total")
-    assert sorted(losses) == list(range(1, STEPS + 1))
-    assert losses[STEPS] == pytest.approx(s["last_loss"]["total"], rel=1e-6)
+    start = s["end_step"] - STEPS  # > 0 when it started from the shipped default weights
+    assert sorted(losses) == list(range(start + 1, start + STEPS + 1))
+    assert losses[start + STEPS] == pytest.approx(s["last_loss"]["total"], rel=1e-6)
     fill = [v for _, v in rec.scalar_list("/buffer/fill")]
     assert fill and all(0.0 < v <= 1.0 for v in fill)
 
@@ -106,5 +111,5 @@ def test_checkpoint_loads_with_the_final_step(live_run):
     assert not [p for p in ck.iterdir() if ".tmp" in p.name]
     t = Trainer(TrainConfig(preset="small", batch=1, crop=(32, 64)))
     load_checkpoint(ck / "latest.pt", t)
-    assert t.step_count == STEPS
+    assert t.step_count == live_run["summary"]["end_step"]
     assert all(np.isfinite(p.detach().numpy()).all() for p in t.net.parameters())
