@@ -30,6 +30,7 @@ import collections
 import copy
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -43,7 +44,10 @@ from rig.errors import DataError
 
 log = logging.getLogger("rigd.finetune")
 
-DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+# RIGD_WEIGHTS_DIR overrides where the shipped default weights are looked for (the daemon tests
+# point it at an empty folder, so their runs start from a fresh init whether or not weights ship)
+DEFAULT_WEIGHTS_DIR = Path(os.environ.get("RIGD_WEIGHTS_DIR")
+                           or Path(__file__).resolve().parent / "weights")
 LATEST = "latest.pt"
 LAST_GOOD = "last_good.pt"
 

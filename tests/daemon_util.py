@@ -87,7 +87,9 @@ def status_step(msg: dict[str, str]) -> int:
 
 def rigd(args: list[str], env: dict[str, str] | None = None, **kw) -> subprocess.Popen:
     """Start ``python -m rig.cli ARGS`` in the repo with one torch thread."""
-    e = dict(os.environ, OMP_NUM_THREADS="1", RERUN_ANALYTICS="0", PYTHONPATH=str(REPO))
+    # RIGD_WEIGHTS_DIR: no shipped default weights, so every run starts from a fresh init at step 0
+    e = dict(os.environ, OMP_NUM_THREADS="1", RERUN_ANALYTICS="0", PYTHONPATH=str(REPO),
+             RIGD_WEIGHTS_DIR=str(REPO / "tests" / "no-default-weights"))
     e.update(env or {})
     return subprocess.Popen(
         [sys.executable, "-m", "rig.cli", *args], cwd=str(REPO), env=e,
