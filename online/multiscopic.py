@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from itertools import combinations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from online.losses import mutual_loss, photometric_loss, smoothness_loss, uncertain_l1_loss
@@ -50,8 +51,20 @@ class LossConfig:
     smooth_k: float = 10.0
     smooth_threshold: float = 0.5
     smooth_gamma: float = 10.0
+    # Image-pyramid levels (pooling factors) at which the whole loss is evaluated and averaged.
+    # (1,) is the paper (full resolution only). At full resolution alone the photometric loss
+    # of a high-frequency texture has a local minimum every texel, and training from scratch
+    # settles on a flat disparity map (measured: EPE stuck at ~2.2 px on 160×120 sim scenes, the
+    # map's spread shrinking to 5 % of the truth's); on pooled images the landscape is smooth
+    # enough to pull the soft-argmin towards the true match (EPE 0.88 px after 240 steps with
+    # (8, 4, 2), 0.93 px with (4,), 2.0 px with (1, 2, 4) — the full-resolution term still
+    # dragging it flat). See docs/RESULTS.md.
+    pyramid: tuple[int, ...] = (8, 4, 2)
 
     def __post_init__(self) -> None:
+        self.pyramid = tuple(int(p) for p in self.pyramid)
+        if not self.pyramid or any(p < 1 for p in self.pyramid):
+            raise ConfigError(f"loss pyramid: expected pooling factors ≥ 1, got {self.pyramid}")
         if self.mode not in MODES:
             raise ConfigError(f"loss mode: expected one of {list(MODES)}, got {self.mode!r}")
         if self.t_sigma <= 0:
@@ -92,8 +105,32 @@ def _scale(scales: dict[str, Tensor], view: str, like: Tensor) -> Tensor:
 
 def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor, Tensor]],
                      scales: dict[str, Tensor], cfg: LossConfig) -> dict[str, Tensor]:
-    """The total loss and its terms (unweighted), see the module docstring.
+    """The total loss and its terms (unweighted), see the module docstring, averaged over the
+    pyramid levels ``cfg.pyramid``: at level p the images and log σ are average-pooled by p and
+    the disparities pooled and divided by p (they are in px of the pooled image).
     Returns {"total", "photo", "unc", "mutual", "smooth"} as 0-d tensors."""
+    if "center" not in images:
+        raise ValueError(f"images: expected a 'center' view, got {sorted(images)}")
+    levels = []
+    for p in cfg.pyramid:
+        if p == 1:
+            levels.append(_loss_at_level(images, outputs, scales, cfg))
+            continue
+        h, w = images["center"].shape[-2:]
+        if h // p < 2 or w // p < 2:
+            raise ValueError(f"loss pyramid level {p}: images of {h}×{w} px are too small")
+        im = {k: F.avg_pool2d(v.float(), p) for k, v in images.items()}
+        out = {k: (F.avg_pool2d(d.float(), p) / p, F.avg_pool2d(s.float(), p))
+               for k, (d, s) in outputs.items()}
+        levels.append(_loss_at_level(im, out, scales, cfg))
+    if len(levels) == 1:
+        return levels[0]
+    return {k: torch.stack([lv[k] for lv in levels]).mean() for k in levels[0]}
+
+
+def _loss_at_level(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor, Tensor]],
+                   scales: dict[str, Tensor], cfg: LossConfig) -> dict[str, Tensor]:
+    """The loss at one resolution (the paper's formula)."""
     if "center" not in images:
         raise ValueError(f"images: expected a 'center' view, got {sorted(images)}")
     center = images["center"].float()

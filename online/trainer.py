@@ -225,6 +225,11 @@ class Trainer:
             # deep copy: Optimizer.load_state_dict keeps same-device tensors as they are, so
             # two live trainers would otherwise share (and doubly update) Adam's moments
             self.optimizer.load_state_dict(copy.deepcopy(sd["optimizer"]))
+            # Adam's saved param groups carry the lr/betas of the run that wrote them; this run's
+            # config wins (fine-tuning a checkpoint at its training lr tripled the error).
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.cfg.lr
+                group["betas"] = self.cfg.betas
         self.step_count = int(sd.get("step", 0))
         self.skipped_steps = int(sd.get("skipped_steps", 0))
         if "scaler" in sd and self.scaler.is_enabled():

@@ -39,7 +39,7 @@ def _out(d, s=0.0):
 @pytest.mark.parametrize("mode", ["2-images", "3-no-cross", "cross", "cross+mutual", "full"])
 def test_true_disparity_beats_wrong_one_in_every_mode(mode):
     images, scales = _rig()
-    cfg = LossConfig(mode=mode)
+    cfg = LossConfig(mode=mode, pyramid=(1,))
     good = multiscopic_loss(images, {"right": _out(D), "left": _out(D)}, scales, cfg)
     bad = multiscopic_loss(images, {"right": _out(D + 1.5), "left": _out(D + 1.5)}, scales, cfg)
     assert good["photo"] < 0.04 < 0.1 < bad["photo"]
@@ -49,7 +49,7 @@ def test_true_disparity_beats_wrong_one_in_every_mode(mode):
 def test_ablation_switches_select_terms():
     images, scales = _rig()
     outputs = {"right": _out(D), "left": _out(D + 2)}  # the left estimate is wrong
-    terms = {m: multiscopic_loss(images, outputs, scales, LossConfig(mode=m))
+    terms = {m: multiscopic_loss(images, outputs, scales, LossConfig(mode=m, pyramid=(1,)))
              for m in ("2-images", "3-no-cross", "cross", "cross+mutual", "full")}
     # 2 images: only the right pair (correct) → the wrong left estimate is invisible
     assert terms["2-images"]["photo"] < 0.04
@@ -78,11 +78,11 @@ def test_photo_is_the_mean_over_the_papers_warps():
         "cr^r": photometric_loss(warp_to_center(images["right"], dr, "right"), c),
         "cr^l": photometric_loss(warp_to_center(images["right"], dl, "right"), c),
     }
-    cross = multiscopic_loss(images, outputs, scales, LossConfig(mode="cross"))["photo"]
+    cross = multiscopic_loss(images, outputs, scales, LossConfig(mode="cross", pyramid=(1,)))["photo"]
     assert cross.item() == pytest.approx(sum(p.values()).item() / 4, rel=1e-6)
-    no_cross = multiscopic_loss(images, outputs, scales, LossConfig(mode="3-no-cross"))["photo"]
+    no_cross = multiscopic_loss(images, outputs, scales, LossConfig(mode="3-no-cross", pyramid=(1,)))["photo"]
     assert no_cross.item() == pytest.approx((p["cl^l"] + p["cr^r"]).item() / 2, rel=1e-6)
-    two = multiscopic_loss(images, outputs, scales, LossConfig(mode="2-images"))["photo"]
+    two = multiscopic_loss(images, outputs, scales, LossConfig(mode="2-images", pyramid=(1,)))["photo"]
     assert two.item() == pytest.approx(p["cr^r"].item(), rel=1e-6)
 
 
@@ -90,11 +90,11 @@ def test_unequal_baselines_scale_disparity():
     images, scales = _rig(scale_left=2.0)
     # outputs are in each pair's own px: the left pair sees 2·D
     outputs = {"right": _out(D), "left": _out(2 * D)}
-    ok = multiscopic_loss(images, outputs, scales, LossConfig(mode="full"))
+    ok = multiscopic_loss(images, outputs, scales, LossConfig(mode="full", pyramid=(1,)))
     assert ok["photo"] < 0.06
     assert ok["mutual"].item() == pytest.approx(0.0, abs=1e-6)
     ignored = {"right": torch.tensor([1.0]), "left": torch.tensor([1.0])}
-    wrong = multiscopic_loss(images, outputs, ignored, LossConfig(mode="full"))
+    wrong = multiscopic_loss(images, outputs, ignored, LossConfig(mode="full", pyramid=(1,)))
     assert wrong["photo"] > 0.1 and wrong["mutual"].item() == pytest.approx(D)
 
 
@@ -102,7 +102,7 @@ def test_total_is_the_weighted_sum_and_gradients_flow():
     images, scales = _rig()
     d = torch.full((1, 1, H, W), D + 0.7, requires_grad=True)
     s = torch.zeros(1, 1, H, W, requires_grad=True)
-    cfg = LossConfig(mode="full", w_photo=1.0, w_unc=0.5, w_mutual=0.25, w_smooth=0.125)
+    cfg = LossConfig(mode="full", w_photo=1.0, w_unc=0.5, w_mutual=0.25, w_smooth=0.125, pyramid=(1,))
     t = multiscopic_loss(images, {"right": (d, s), "left": (d * 1.1, s)}, scales, cfg)
     want = t["photo"] + 0.5 * t["unc"] + 0.25 * t["mutual"] + 0.125 * t["smooth"]
     assert t["total"].item() == pytest.approx(want.item())
@@ -117,7 +117,7 @@ def test_uncertain_view_is_supervised_by_the_confident_one():
     unc = torch.full((1, 1, H, W), 1.5)  # σ > e: uncertain
     conf = torch.zeros(1, 1, H, W)
     t = multiscopic_loss(images, {"right": (dr, conf), "left": (dl, unc)}, scales,
-                         LossConfig(mode="full", w_photo=0, w_unc=0, w_smooth=0))
+                         LossConfig(mode="full", w_photo=0, w_unc=0, w_smooth=0, pyramid=(1,)))
     t["total"].backward()
     assert dr.grad is None or dr.grad.abs().sum() == 0  # the confident map is a label
     assert dl.grad.abs().sum() > 0
@@ -136,3 +136,28 @@ def test_config_and_input_errors():
         multiscopic_loss({"right": images["right"]}, {"right": _out(D)}, scales, LossConfig())
     with pytest.raises(ValueError, match="expected view 'bottom'"):
         multiscopic_loss(images, {"bottom": _out(D)}, scales, LossConfig())
+
+
+def test_pyramid_levels_average_the_formula_on_pooled_inputs():
+    import torch.nn.functional as F
+
+    images, scales = _rig()
+    outputs = {"right": _out(D), "left": _out(D + 0.5)}
+    one = LossConfig(mode="full", pyramid=(1,))
+    p2 = multiscopic_loss(images, outputs, scales, LossConfig(mode="full", pyramid=(2,)))
+    pooled_im = {k: F.avg_pool2d(v, 2) for k, v in images.items()}
+    pooled_out = {k: (F.avg_pool2d(d, 2) / 2, F.avg_pool2d(s, 2)) for k, (d, s) in outputs.items()}
+    by_hand = multiscopic_loss(pooled_im, pooled_out, scales, one)
+    for k in by_hand:
+        assert p2[k] == pytest.approx(float(by_hand[k]), rel=1e-5), k
+    both = multiscopic_loss(images, outputs, scales, LossConfig(mode="full", pyramid=(1, 2)))
+    full = multiscopic_loss(images, outputs, scales, one)
+    assert both["total"] == pytest.approx(float(full["total"] + p2["total"]) / 2, rel=1e-5)
+    # the default pyramid still ranks the true disparity far above a wrong one
+    good = multiscopic_loss(images, {"right": _out(D), "left": _out(D)}, scales, LossConfig())
+    bad = multiscopic_loss(images, {"right": _out(D + 3.0), "left": _out(D + 3.0)}, scales, LossConfig())
+    assert 2 * good["photo"] < bad["photo"]
+    with pytest.raises(ConfigError, match="pyramid"):
+        LossConfig(pyramid=(0,))
+    with pytest.raises(ValueError, match="too small"):
+        multiscopic_loss(images, outputs, scales, LossConfig(pyramid=(1000,)))

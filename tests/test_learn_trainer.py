@@ -172,3 +172,15 @@ def test_self_supervised_steps_lower_loss_and_epe_on_sim_scenes():
     epe1, loss1 = epe(), t.evaluate_loss(batch)
     assert loss1 < 0.8 * loss0, (loss0, loss1)
     assert epe1 < 0.7 * epe0, (epe0, epe1)
+    # and it matches for real: a flat map (the failure mode at full resolution) scores the
+    # constant-median guess, which the trained net must clearly beat
+    flat = sum(float((gt[i] - gt[i].median()).abs().mean()) for i in range(4)) / 4
+    assert epe1 < 0.7 * flat, (epe1, flat)
+
+
+def test_loading_a_checkpoint_keeps_this_runs_learning_rate():
+    a = Trainer(TrainConfig(lr=1e-3), device="cpu")
+    b = Trainer(TrainConfig(lr=1e-4, betas=(0.8, 0.99)), device="cpu")
+    b.load_state_dict(a.state_dict())
+    assert [g["lr"] for g in b.optimizer.param_groups] == [1e-4] * len(b.optimizer.param_groups)
+    assert all(g["betas"] == (0.8, 0.99) for g in b.optimizer.param_groups)
