@@ -230,7 +230,7 @@ def finetune_on(trainer: Trainer, scenes: list[Multiview], steps: int, batch: in
 
 
 def trainer_from(weights: Path, b: Budget, lr: float, batch: int) -> Trainer:
-    t = Trainer(TrainConfig(preset="small", lr=lr, batch=batch, crop=b.crop,
+    t = Trainer(TrainConfig(preset="small", lr=lr, batch=batch, crop=b.crop, freeze_bn=True,
                             loss=LossConfig(mode="full")), device="cpu")
     load_checkpoint(weights, t)
     # a checkpoint's Adam state carries its own learning rate: use the one asked for

@@ -37,6 +37,10 @@ class TrainConfig:
     amp: bool = True  # CUDA only: bf16 autocast where supported, else fp16 with a GradScaler
     cpu_bf16: bool = True  # CPU only: bf16 autocast of the convolutions (regression stays fp32)
     grad_clip: float | None = 10.0
+    # Fine-tuning: keep BatchNorm on its running statistics (no update). Online steps see one
+    # small batch of one scene at a time; letting BN re-estimate its statistics from that
+    # drove a well-trained net from 1.2 px to 10 px EPE within 30 steps (sim and Middlebury).
+    freeze_bn: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.loss, dict):
@@ -166,6 +170,10 @@ class Trainer:
         {view: (B,)}}. Returns the loss terms as floats and "skipped" (1.0 if the loss or
         the gradients were non-finite: no update, ``skipped_steps`` += 1)."""
         self.net.train()
+        if self.cfg.freeze_bn:
+            for m in self.net.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
         self.optimizer.zero_grad(set_to_none=True)
         terms = self._loss_terms(batch)
         total = terms["total"]

@@ -73,6 +73,7 @@ def trainer_config(cfg: RigConfig):
     w = f.loss_weights
     return TrainConfig(
         preset=f.preset, lr=f.lr, batch=f.batch, crop=tuple(f.crop),
+        freeze_bn=True,  # fine-tuning: one scene's small batches must not re-estimate BN stats
         loss=LossConfig(mode=f.loss_mode, w_photo=w.photo, w_unc=w.unc, w_mutual=w.mutual,
                         w_smooth=w.smooth),
     )

@@ -184,3 +184,21 @@ def test_loading_a_checkpoint_keeps_this_runs_learning_rate():
     b.load_state_dict(a.state_dict())
     assert [g["lr"] for g in b.optimizer.param_groups] == [1e-4] * len(b.optimizer.param_groups)
     assert all(g["betas"] == (0.8, 0.99) for g in b.optimizer.param_groups)
+
+
+def test_freeze_bn_fine_tunes_weights_but_keeps_batchnorm_statistics():
+    torch.manual_seed(0)
+    images = {v: torch.rand(1, 3, 32, 64) for v in ("left", "center", "right")}
+    batch = {"images": images, "scales": {"left": torch.ones(1), "right": torch.ones(1)}}
+    t = Trainer(TrainConfig(max_disp=16, lr=1e-3, freeze_bn=True, crop=(32, 64)), device="cpu")
+    bn = next(m for m in t.net.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    conv = next(m for m in t.net.modules() if isinstance(m, torch.nn.Conv2d))
+    mean0, w0 = bn.running_mean.clone(), conv.weight.detach().clone()
+    t.step(batch)
+    assert torch.equal(bn.running_mean, mean0)  # statistics untouched
+    assert not torch.equal(conv.weight, w0)  # but the weights learn
+    t2 = Trainer(TrainConfig(max_disp=16, lr=1e-3, crop=(32, 64)), device="cpu")
+    bn2 = next(m for m in t2.net.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    m2 = bn2.running_mean.clone()
+    t2.step(batch)
+    assert not torch.equal(bn2.running_mean, m2)  # default training does update them
