@@ -36,8 +36,9 @@ import cv2
 import numpy as np
 
 from benchmarks.common import report
-from calibration.calibfile import Calibration, CameraCalibration
-from calibration.collinear import CameraGeometry, collinear_rectify
+from calibration.calibfile import Calibration
+from calibration.collinear import CameraGeometry
+from calibration.pipeline import calibration_from_geometry
 from calibration.rectify import Rectifier
 from capture.multieye import MultiEyeRig
 from capture.opencv_camera import OpenCVCamera, default_capture_factory
@@ -84,13 +85,7 @@ def true_calibration(rig: SimRig, size: tuple[int, int]) -> Calibration:
         K[0, 2] = K[0, 2] * sx + (sx - 1) / 2
         K[1, 2] = K[1, 2] * sx + (sx - 1) / 2
         cams[v] = CameraGeometry(K, np.asarray(c.dist, np.float64), c.R, c.center_m, RAW)
-    rect = collinear_rectify(cams, "center", size, margin=0.02)
-    cc = {v: CameraCalibration(K=c.K, dist=c.dist, rotation=c.R, center_m=c.center_m,
-                               image_size=RAW, R=rect.rotations[v], P=rect.projections[v],
-                               position_m=rect.positions_m[v], axis=rect.axes[v])
-          for v, c in cams.items()}
-    return Calibration("multi-eye", "center", cc, rect.size, rect.K, rect.R_rect, rect.crop,
-                       rect.focal_unscaled, "sim-true-cameras", id="bench-pipeline")
+    return calibration_from_geometry(cams, "center", size, 0.02, "sim-true-cameras", "bench-pipeline")
 
 
 # ---------------------------------------------------------------------------- CPU probes

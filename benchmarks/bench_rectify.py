@@ -24,8 +24,9 @@ import cv2
 import numpy as np
 
 from benchmarks.common import report, time_it
-from calibration.calibfile import Calibration, CameraCalibration
-from calibration.collinear import CameraGeometry, collinear_rectify
+from calibration.calibfile import Calibration
+from calibration.collinear import CameraGeometry
+from calibration.pipeline import calibration_from_geometry
 from calibration.rectify import Rectifier
 from capture.multiview import Multiview
 
@@ -42,13 +43,7 @@ def _calibration(size: tuple[int, int]) -> Calibration:
                       [0, 0, 1]])
         R, _ = cv2.Rodrigues(np.deg2rad(rng.uniform(-1, 1, 3)))
         cams[v] = CameraGeometry(K, np.array([-0.08, 0.03, 0, 0, 0]), R, np.array([x, 0, 0]), RAW)
-    rect = collinear_rectify(cams, "center", size, margin=0.02)
-    cc = {v: CameraCalibration(K=c.K, dist=c.dist, rotation=c.R, center_m=c.center_m,
-                               image_size=RAW, R=rect.rotations[v], P=rect.projections[v],
-                               position_m=rect.positions_m[v], axis=rect.axes[v])
-          for v, c in cams.items()}
-    return Calibration("multi-eye", "center", cc, rect.size, rect.K, rect.R_rect, rect.crop,
-                       rect.focal_unscaled, "checkerboard:9x6:25", id="bench")
+    return calibration_from_geometry(cams, "center", size, 0.02, "checkerboard:9x6:25", "bench")
 
 
 def main(argv: list[str] | None = None) -> None:

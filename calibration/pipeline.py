@@ -171,3 +171,19 @@ def calibrate_rig(
         board=board.spec(), extra=extra,
     )
     return CalibrationResult(calib, detections, intr, ext, rect)
+
+
+def calibration_from_geometry(geoms: dict[str, CameraGeometry], reference: str,
+                              size: tuple[int, int], margin: float, board: str,
+                              calib_id: str, rig_kind: str = "multi-eye") -> Calibration:
+    """A Calibration for cameras whose geometry is already known (a simulator's true cameras, a
+    benchmark's synthetic rig): collinear rectification to ``size`` (W, H), no board fit."""
+    rect = collinear_rectify(geoms, reference, size, margin)
+    cameras = {
+        v: CameraCalibration(K=g.K, dist=g.dist, rotation=g.R, center_m=g.center_m,
+                             image_size=g.image_size, R=rect.rotations[v], P=rect.projections[v],
+                             position_m=rect.positions_m[v], axis=rect.axes[v])
+        for v, g in geoms.items()
+    }
+    return Calibration(rig_kind, reference, cameras, rect.size, rect.K, rect.R_rect, rect.crop,
+                       rect.focal_unscaled, board, id=calib_id)
