@@ -60,6 +60,11 @@ def test_silent_board_gets_soft_reset_then_moves_and_waits_for_idle(sim):
         assert sim.x == 0.0
 
 
+# The simulator notices the client's open of the pty only by polling; about one run in ten
+# under load it misses the moment and its banner is lost (the rail then correctly falls back to a
+# soft reset, so resets == 1). A simulator-timing flake, not a rail fault: rerun it, keep the
+# assertion.
+@pytest.mark.flaky(reruns=2)
 def test_banner_on_open_needs_no_reset_and_garbage_before_it_is_ignored():
     with GrblSim(banner_on_open=True, boot_noise=b"\x00\xf0\x8c junk\r\nok\r\n") as sim:
         # The production wait (2.5 s): on a loaded CI machine the simulator's open detection

@@ -227,12 +227,15 @@ class GrblRail(Rail):
             except ValueError:
                 self._garbage(line)
                 return
+            # Queue first: whoever sees ``_alarm`` set must also find the alarm in the reply
+            # queue, so that the next command's drain discards it instead of a late put landing
+            # after the drain and failing that command (seen under load: '$H' "ended in ALARM").
+            self._replies.put(("alarm", code))
             self._alarm = code
             if code in _POSITION_LOST_ALARMS:
                 self._known = False
-            log.warning("rail %s: %s", self.cfg.port, describe_alarm(code))
-            self._replies.put(("alarm", code))
             self._status_event.set()
+            log.warning("rail %s: %s", self.cfg.port, describe_alarm(code))
         elif line.startswith("<") and line.endswith(">"):
             try:
                 st = parse_status(line)

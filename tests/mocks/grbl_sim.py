@@ -141,7 +141,23 @@ class GrblSim:
             # pyserial's open, which flushes the input buffer at its end: with 0.1 s a loaded
             # machine flushed the banner away now and then.
             time.sleep(0.5)
+            if not self._client_still_there():
+                return  # a false start: nobody holds the port after all, say nothing
             self._boot()
+
+    def _client_still_there(self) -> bool:
+        """After the boot delay: is a client really holding the slave side? (A read of the
+        master fails with EIO when nobody is; bytes the client sent meanwhile are processed.)"""
+        try:
+            r, _, _ = select.select([self.master], [], [], 0)
+            if r:
+                data = os.read(self.master, 1024)
+                for b in data:
+                    self._byte(bytes([b]))
+        except OSError:
+            self.client_open = False
+            return False
+        return True
 
     def _boot(self) -> None:
         self._send(self.boot_noise + BANNER)
