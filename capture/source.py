@@ -82,10 +82,11 @@ class SimSource(RigSource):
 
     kind = "sim"
 
-    def __init__(self, cfg: RigConfig):
+    def __init__(self, cfg: RigConfig, **overrides):
+        """``overrides`` replace SimConfig fields of the rig file (see :func:`sim_config`)."""
         from capture.sim import SimRig
 
-        self._sim_cfg = sim_config(cfg)
+        self._sim_cfg = sim_config(cfg, **overrides)
         self._rig_cls = SimRig
         self.rig = None
         self.captured = 0

@@ -24,7 +24,7 @@ import numpy as np
 from calibration.board import BoardDetection, BoardDetector, BoardSpec
 from calibration.extrinsics import choose_reference
 from capture.multiview import Multiview
-from capture.source import RigSource
+from capture.source import RigSource, SimSource, make_source
 from rig.errors import DataError
 
 log = logging.getLogger("rigd.calibrate")
@@ -36,27 +36,15 @@ _CELL_NAMES = [["top-left", "top", "top-right"], ["left", "middle", "right"],
                ["bottom-left", "bottom", "bottom-right"]]
 
 
-class SimBoardSource(RigSource):
-    """The sim rig's raw cameras looking at a calibration board in random poses."""
-
-    kind = "sim"
+class SimBoardSource(SimSource):
+    """The sim rig's raw cameras looking at a calibration board in random poses: the rig's own
+    SimSource (same raw cameras, all camera fields from the rig file) with an empty scene."""
 
     def __init__(self, cfg, board: BoardSpec, seed: int | None = None):
-        from capture.sim import SimRig
-        from capture.source import sim_config
-
-        s = cfg.sim
-        # The same raw cameras as the rig's SimSource (all camera fields from the rig file).
-        self._sim_cfg = sim_config(cfg, output="raw", n_surfaces=0)
-        self._rig_cls = SimRig
+        super().__init__(cfg, output="raw", n_surfaces=0)
         self.board = board
-        self.seed = s.seed if seed is None else seed
-        self.rig = None
+        self.seed = cfg.sim.seed if seed is None else seed
         self._poses: list = []
-        self.captured = 0
-
-    def open(self) -> None:
-        self.rig = self._rig_cls(self._sim_cfg)
 
     def capture(self) -> Multiview:
         from capture.sim.board import random_board_poses, render_board
@@ -83,16 +71,10 @@ class SimBoardSource(RigSource):
         return Multiview(images=images, timestamps_ns={v: stamp for v in images},
                          positions_m={v: 0.0 for v in images}, rig_kind="sim", seq=stamp)
 
-    def close(self) -> None:
-        self.rig = None
-
-
 def make_board_source(cfg, board: BoardSpec) -> RigSource:
     """The source ``--collect`` reads: the rig's own, or for the sim a board-showing stand-in."""
     if cfg.kind == "sim":
         return SimBoardSource(cfg, board)
-    from capture.source import make_source
-
     return make_source(cfg)
 
 
