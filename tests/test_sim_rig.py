@@ -195,6 +195,15 @@ def test_scene_covers_every_pixel_with_texture():
     (dict(n_surfaces=1.5), "sim.n_surfaces"),
     (dict(seed=-1), "sim.seed"),
     (dict(focal_px="560"), "sim.focal_px"),
+    (dict(realism=1.5), "sim.realism"),
+    (dict(realism=-0.1), "sim.realism"),
+    (dict(p_repeated=-0.1), "sim.p_repeated"),
+    (dict(p_gradient=1.2), "sim.p_gradient"),
+    (dict(p_low_texture=0.6, p_repeated=0.6), "sim.p_"),
+    (dict(thin_structures=1.5), "sim.thin_structures"),
+    (dict(vignetting=2.0), "sim.vignetting"),
+    (dict(read_noise=float("inf")), "sim.read_noise"),
+    (dict(exposure_jitter="10%"), "sim.exposure_jitter"),
 ])
 def test_bad_config_raises_one_line_config_error(kw, field):
     with pytest.raises(ConfigError) as e:
@@ -213,6 +222,10 @@ def test_bad_render_output_raises():
     dict(min_depth_m=7.0, max_depth_m=8.0, **SMALL),
     dict(min_depth_m=0.05, max_depth_m=100.0, **SMALL),
     dict(n_surfaces=16, drift_m_per_s=5.0, **SMALL),
+    # the hard sim: surface kinds and thin strips (which drift too)
+    dict(realism=1.0, n_surfaces=16, drift_m_per_s=5.0, **SMALL),
+    dict(realism=1.0, min_depth_m=7.0, max_depth_m=8.0, **SMALL),
+    dict(n_surfaces=0, thin_structures=12, drift_m_per_s=2.0, **SMALL),
 ])
 def test_depth_range_holds_for_odd_configs_and_all_times(kw):
     cfg = SimConfig(seed=1, **kw)

@@ -132,18 +132,9 @@ def test_occlusion_masks_are_real_and_near_depth_edges(cross_mv, view):
     assert occ[~inside].all()
 
 
-def test_depth_pass_matches_independent_ray_casting():
-    """Exactness of f·b/Z: intersect center rays with every plane by hand (n·X = n·o, inside
-    the rectangle, nearest wins) and compare with the rig's ground truth."""
-    rig = SimRig(SimConfig(seed=17, **SMALL))
-    t = 0.7
-    mv = rig.render(t=t)
-    planes = rig.layout.planes_at(t)
-    cam = rig.ideal_cameras["center"]
-    rng = np.random.default_rng(0)
-    H, W = mv.gt_disparity.shape
-    u = rng.integers(0, W, 400).astype(np.float64)
-    v = rng.integers(0, H, 400).astype(np.float64)
+def ray_cast_depth(cam, planes, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Depth Z of the nearest plane each center ray (pixel centres u, v) meets, by hand: n·X = n·o,
+    inside the rectangle, nearest wins; inf where none (independent of the renderer's maths)."""
     rays = np.stack([u, v, np.ones_like(u)], axis=1) @ np.linalg.inv(cam.K).T  # z = 1
     best = np.full(len(u), np.inf)
     for p in planes:
@@ -154,6 +145,22 @@ def test_depth_pass_matches_independent_ray_casting():
         w, h = p.size_m
         inside = (z > 0) & (local[:, 0] >= 0) & (local[:, 0] <= w) & (local[:, 1] >= 0) & (local[:, 1] <= h)
         best = np.where(inside & (z < best), z, best)
+    return best
+
+
+def test_depth_pass_matches_independent_ray_casting():
+    """Exactness of f·b/Z: intersect center rays with every plane by hand and compare with the
+    rig's ground truth."""
+    rig = SimRig(SimConfig(seed=17, **SMALL))
+    t = 0.7
+    mv = rig.render(t=t)
+    planes = rig.layout.planes_at(t)
+    cam = rig.ideal_cameras["center"]
+    rng = np.random.default_rng(0)
+    H, W = mv.gt_disparity.shape
+    u = rng.integers(0, W, 400).astype(np.float64)
+    v = rng.integers(0, H, 400).astype(np.float64)
+    best = ray_cast_depth(cam, planes, u, v)
     expected = SMALL["focal_px"] * rig.cfg.baseline_m / best
     got = mv.gt_disparity[v.astype(int), u.astype(int)]
     assert np.isfinite(best).all()

@@ -10,10 +10,13 @@ Public API (a contract for the calibration, learner and daemon stages)::
     poses = random_board_poses(20, seed=0, cameras=rig.raw_cameras)
     obj = board_object_points("checkerboard", 9, 6, 0.025)
 
-Modules: config (SimConfig + validation), textures (dead leaves + 1/f noise), cameras
-(SimCamera, ideal and raw camera sets), render (planes → image: homography warps, z-buffer,
-supersampling, lens distortion by one remap), scene (random drifting layouts), truth (exact
-disparity and occlusion by ray casting), board (checkerboard / ChArUco), rig (SimRig).
+Modules: config (SimConfig + validation; ``realism`` turns the hard sim on), textures (dead
+leaves + 1/f noise, and the kinds a local matcher fails on: low texture, textureless, gradient,
+repeated), cameras (SimCamera, ideal and raw camera sets), render (planes → image: homography
+warps, z-buffer, supersampling, lens distortion by one remap), scene (random drifting layouts,
+thin strips), truth (exact disparity and occlusion by ray casting), photometry (per-camera
+exposure, white balance, vignetting, blur, noise, after the render), board (checkerboard /
+ChArUco), rig (SimRig).
 A SimRig is not thread-safe: use it from one thread (e.g. the capture thread).
 """
 

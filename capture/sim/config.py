@@ -19,6 +19,32 @@ VIEW_OFFSETS: dict[str, tuple[float, float]] = {
 
 OUTPUTS = ("ideal", "raw")
 
+#: Surface kinds of a layout; "natural" (dead leaves on 1/f noise) takes whatever probability
+#: the others leave. See textures.surface_texture.
+SURFACE_KINDS = ("natural", "low_texture", "textureless", "gradient", "repeated")
+
+#: Value of each realism knob at ``realism = 1`` (a knob left at None is ``realism × this``).
+REALISM_FULL: dict[str, float] = {
+    "p_low_texture": 0.12,
+    "p_textureless": 0.06,
+    "p_gradient": 0.10,
+    "p_repeated": 0.14,
+    "thin_structures": 6,
+    "exposure_jitter": 0.10,
+    "white_balance_jitter": 0.06,
+    "vignetting": 0.4,
+    "read_noise": 1.0,
+    "shot_noise": 2.0,
+    "blur_sigma_px": 1.0,
+}
+
+#: Upper bound of each knob (validation).
+_KNOB_MAX: dict[str, float] = {
+    "p_low_texture": 1.0, "p_textureless": 1.0, "p_gradient": 1.0, "p_repeated": 1.0,
+    "thin_structures": 64, "exposure_jitter": 0.5, "white_balance_jitter": 0.5,
+    "vignetting": 1.0, "read_noise": 50.0, "shot_noise": 50.0, "blur_sigma_px": 5.0,
+}
+
 
 @dataclass
 class SimConfig:
@@ -38,6 +64,29 @@ class SimConfig:
     seed: everything random (layouts, textures, raw camera errors) derives from it.
     relayout_every: ``capture()`` draws a fresh layout after this many captures (0 = never).
     supersample: anti-aliasing factor per axis (colour is rendered at this scale, box-filtered).
+
+    What StereoSGBM cannot do (ground truth stays exact: surfaces are still planes, and the
+    photometric effects are applied to each camera's image after the ideal render):
+
+    realism: the one switch, in [0, 1]. Every knob below left at None takes
+        ``realism × REALISM_FULL[knob]``; 0 (the default) is the ideal sim of old, bit for bit,
+        1 turns everything on. A knob set explicitly wins (0 disables that effect).
+    p_low_texture, p_textureless, p_gradient, p_repeated: probability of each surface kind
+        (very low contrast noise; flat colour; linear/radial colour ramps; stripes, checkers,
+        grids and dots with a period of 3–20 texels ≈ px where the surface is nearest); each
+        surface of a layout draws its kind, "natural" takes the rest (the background never
+        draws "textureless": it becomes "low_texture").
+    thin_structures: a layout gets 0 … this many thin strips (poles, wires: 2–6 px wide),
+        fronto-parallel, in front of the background.
+    exposure_jitter: per-camera exposure × gain factor ``1 ± exposure_jitter``.
+    white_balance_jitter: per-camera, per-channel gain ``1 ± white_balance_jitter``.
+    vignetting: strength of a cos⁴ falloff, ``gain = 1 − s·(1 − cos⁴θ)``, per camera
+        ``s ∈ [0.6, 1]·vignetting``.
+    read_noise, shot_noise: sensor noise std in grey levels, ``σ² = read² + shot²·I/255``
+        (per camera ×0.8 … 1.2); fresh at every render, a function of (seed, scene, time).
+    blur_sigma_px: mild defocus, Gaussian σ per camera in ``[0.5, 1]·blur_sigma_px`` px.
+    Per-camera values are drawn once per rig from the seed (real cameras keep their
+    differences); ``SimRig.photometry`` holds them.
     """
 
     width: int = 640
@@ -56,10 +105,36 @@ class SimConfig:
     seed: int = 0
     relayout_every: int = 50
     supersample: int = 2
+    realism: float = 0.0
+    p_low_texture: float | None = None
+    p_textureless: float | None = None
+    p_gradient: float | None = None
+    p_repeated: float | None = None
+    thin_structures: int | None = None
+    exposure_jitter: float | None = None
+    white_balance_jitter: float | None = None
+    vignetting: float | None = None
+    read_noise: float | None = None
+    shot_noise: float | None = None
+    blur_sigma_px: float | None = None
 
     def __post_init__(self) -> None:
         self.views = tuple(self.views)
         validate(self)
+
+    def knob(self, name: str) -> float:
+        """The effective value of a realism knob: its own if set, else ``realism × full``."""
+        value = getattr(self, name)
+        if value is None:
+            value = self.realism * REALISM_FULL[name]
+            if name == "thin_structures":
+                value = int(round(value))
+        return value
+
+    def surface_mix(self) -> dict[str, float]:
+        """kind → probability (the effective mix, summing to 1)."""
+        mix = {k: float(self.knob(f"p_{k}")) for k in SURFACE_KINDS[1:]}
+        return {"natural": max(0.0, 1.0 - sum(mix.values())), **mix}
 
 
 def _positive_int(cfg: SimConfig, name: str, lo: int = 1, hi: int = 16384) -> None:
@@ -103,6 +178,25 @@ def validate(cfg: SimConfig) -> None:
     if "center" not in cfg.views or len(cfg.views) < 2:
         raise ConfigError(
             f"sim.views: expected 'center' and at least one side view, got {list(cfg.views)}"
+        )
+    _positive_float(cfg, "realism", allow_zero=True)
+    if cfg.realism > 1:
+        raise ConfigError(f"sim.realism: expected a number in [0, 1], got {cfg.realism!r}")
+    for name, hi in _KNOB_MAX.items():
+        value = getattr(cfg, name)
+        if value is None:
+            continue
+        if name == "thin_structures":
+            _positive_int(cfg, name, lo=0, hi=int(hi))
+            continue
+        _positive_float(cfg, name, allow_zero=True)
+        if value > hi:
+            raise ConfigError(f"sim.{name}: expected a number in [0, {hi}], got {value!r}")
+    total = sum(cfg.knob(f"p_{k}") for k in SURFACE_KINDS[1:])
+    if total > 1 + 1e-9:
+        raise ConfigError(
+            f"sim.p_low_texture + p_textureless + p_gradient + p_repeated: expected at most 1, "
+            f"got {total:.3g}; lower some of them"
         )
     if cfg.output not in OUTPUTS:
         raise ConfigError(f"sim.output: expected one of {list(OUTPUTS)}, got {cfg.output!r}")

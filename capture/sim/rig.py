@@ -8,8 +8,14 @@ built ahead in small steps (one step of ~0.05–0.1 s per capture, from the capt
 switch on), so a live source does not stall for a whole layout (~0.5 s); whatever is left at
 the switch is finished then. The result is the same layout that ``new_scene()`` would draw.
 
-Determinism: raw camera errors come from ``SeedSequence([seed, 1])`` and the k-th layout from
-``SeedSequence([seed, 2, k])``; nothing depends on wall-clock time except the timestamps.
+Photometry (capture.sim.photometry): each camera's image, ideal or raw, goes through that
+camera's exposure/gain, white balance, vignetting, blur and noise after the ideal render; ground
+truth is computed from the geometry alone, so it is the same with or without them.
+
+Determinism: raw camera errors come from ``SeedSequence([seed, 1])``, the k-th layout from
+``SeedSequence([seed, 2, k])``, the cameras' photometric differences from
+``SeedSequence([seed, 3])`` and the sensor noise of a render from ``SeedSequence([seed, 4,
+scene index, output, time in µs])``; nothing depends on wall-clock time except the timestamps.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import numpy as np
 from capture.multiview import Multiview
 from capture.sim.cameras import SimCamera, make_ideal_cameras, make_raw_cameras
 from capture.sim.config import OUTPUTS, VIEW_OFFSETS, SimConfig, validate
+from capture.sim.photometry import CameraPhotometry, apply_photometry, draw_photometry, gain_map
 from capture.sim.render import render_plane_texture, render_view
 from capture.sim.scene import SceneLayout, layout_builder
 from capture.sim.textures import run_steps
@@ -46,6 +53,7 @@ class SimRig:
 
     ideal_cameras: view → SimCamera, shared K, R = I, centres (±b, 0, 0) / (0, ±b, 0), no
         distortion. raw_cameras: view → the TRUE raw SimCamera (own K, distortion, pose error).
+    photometry: view → CameraPhotometry, the camera's fixed photometric differences.
     """
 
     def __init__(self, cfg: SimConfig | None = None):
@@ -56,6 +64,9 @@ class SimRig:
         self.ideal_cameras: dict[str, SimCamera] = make_ideal_cameras(self.cfg)
         raw_rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 1]))
         self.raw_cameras: dict[str, SimCamera] = make_raw_cameras(self.cfg, raw_rng)
+        photo_rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 3]))
+        self.photometry: dict[str, CameraPhotometry] = draw_photometry(self.cfg, photo_rng)
+        self._gain_maps: dict[tuple[str, str], np.ndarray] = {}
         self.scene_index = -1
         self.scene_time_s = 0.0
         self.captures = 0
@@ -119,6 +130,7 @@ class SimRig:
         cams = self.ideal_cameras if output == "ideal" else self.raw_cameras
         ss = self.cfg.supersample
         images = {v: render_view(cam, planes, ss, backdrop=True) for v, cam in cams.items()}
+        images = self._photometric(images, cams, output, t)
         stamp = time.monotonic_ns()
         b = self.cfg.baseline_m
         positions = {}
@@ -149,6 +161,23 @@ class SimRig:
             gt_disparity=disparity_from_invdepth(invd, self.cfg.focal_px, b),
             occlusion=occlusion, **mv_kwargs,
         )
+
+    def _photometric(self, images: dict[str, np.ndarray], cams: dict[str, SimCamera],
+                     output: str, t: float) -> dict[str, np.ndarray]:
+        """Each view's image through its camera's photometry (module docstring)."""
+        if all(p.is_identity for p in self.photometry.values()):
+            return images
+        t_us = int(round(abs(t) * 1e6)) * 2 + (t < 0)
+        rng = np.random.default_rng(np.random.SeedSequence(
+            [self.cfg.seed, 4, max(self.scene_index, 0), OUTPUTS.index(output), t_us]))
+        out = {}
+        for v, img in images.items():
+            p = self.photometry[v]
+            key = (output, v)
+            if key not in self._gain_maps:
+                self._gain_maps[key] = gain_map(cams[v], p)
+            out[v] = apply_photometry(img, p, self._gain_maps[key], rng)
+        return out
 
     def render_plane_texture(self, camera: SimCamera, texture: np.ndarray, rvec, tvec, size_m,
                              background: np.ndarray | tuple | None = None) -> np.ndarray:

@@ -6,6 +6,13 @@ surfaces, i.e. large disparities, are as common as far ones), many placed next t
 so that they partly overlap and occlude each other; plus a large, nearly fronto-parallel
 background plane near ``max_depth_m`` that fills every camera's view.
 
+Surface kinds (``SimConfig.surface_mix``): each surface, the background included, draws its
+texture kind (natural, low texture, textureless, gradient, repeated pattern); then 0 …
+``thin_structures`` thin strips (poles, wires, 2–6 px wide in the image) are added in front of
+the background. A strip is a plane like any other surface, so its disparity and the occlusion
+it casts come exactly from the ray casting. With the defaults (realism 0) no kind or strip is
+drawn, and the generator's stream (hence every layout) is the one of before.
+
 Motion: each surface oscillates along its own direction, ``c(t) = c0 + A·sin(2πt/T + φ)``, with
 peak speed ``drift_m_per_s``; the motion is bounded, so a layout can run live for ever without
 surfaces leaving the depth range.
@@ -19,9 +26,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from capture.sim.config import SimConfig
+from capture.sim.config import SURFACE_KINDS, SimConfig
 from capture.sim.render import TexturedPlane
-from capture.sim.textures import natural_texture_steps, run_steps
+from capture.sim.textures import run_steps, surface_texture_steps
 
 MAX_TEXTURE_SIDE = 1400
 
@@ -42,6 +49,7 @@ class Surface:
     amplitude: np.ndarray
     period_s: float = 10.0
     phase: float = 0.0
+    kind: str = "natural"
 
     def plane_at(self, t: float) -> TexturedPlane:
         c = self.centre + self.amplitude * np.sin(2.0 * np.pi * t / self.period_s + self.phase)
@@ -77,13 +85,25 @@ def _rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return Ry @ Rx @ Rz
 
 
-def _texture_for(rng: np.random.Generator, size_m, nearest_z: float, focal_px: float):
+def _texture_for(rng: np.random.Generator, size_m, nearest_z: float, focal_px: float,
+                 kind: str = "natural"):
     """Texture at about one texel per output pixel where the surface is nearest (in steps:
     a generator that returns the (Ht, Wt, 3) uint8 texture)."""
     texel = nearest_z / focal_px
     wt = int(np.clip(round(size_m[0] / texel), 16, MAX_TEXTURE_SIDE))
     ht = int(np.clip(round(size_m[1] / texel), 16, MAX_TEXTURE_SIDE))
-    return natural_texture_steps(rng, ht, wt)
+    return surface_texture_steps(rng, kind, ht, wt)
+
+
+def _draw_kind(cfg: SimConfig, rng: np.random.Generator, background: bool = False) -> str:
+    """A surface kind from cfg's mix; no draw at all (the old stream) when the mix is all
+    natural. The background is never textureless (it would blank most of the image)."""
+    mix = cfg.surface_mix()
+    if mix["natural"] >= 1.0:
+        return "natural"
+    kind = str(SURFACE_KINDS[int(np.searchsorted(np.cumsum([mix[k] for k in SURFACE_KINDS]),
+                                                 rng.random(), side="right").clip(0, 4))])
+    return "low_texture" if background and kind == "textureless" else kind
 
 
 def _background(cfg: SimConfig, rng: np.random.Generator) -> Generator[None, None, Surface]:
@@ -97,8 +117,9 @@ def _background(cfg: SimConfig, rng: np.random.Generator) -> Generator[None, Non
     R = _rotation(rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), 0.0)
     centre = np.array([0.0, 0.0, z])
     s = Surface(np.zeros((1, 1, 3), np.uint8), R, centre, (w, h), np.zeros(3))
+    s.kind = _draw_kind(cfg, rng, background=True)
     nearest = float(s.corners0()[:, 2].min())
-    s.texture = yield from _texture_for(rng, (w, h), nearest, cfg.focal_px)
+    s.texture = yield from _texture_for(rng, (w, h), nearest, cfg.focal_px, s.kind)
     return s
 
 
@@ -174,6 +195,50 @@ def layout_builder(cfg: SimConfig, rng: np.random.Generator) -> Generator[None, 
             k = s.centre[2] / z  # keep the image size while moving in depth
             s.size_m = (size[0] * k, size[1] * k)
             zs = s.corners0()[:, 2]
-        s.texture = yield from _texture_for(rng, s.size_m, float(zs.min() - abs(amplitude[2])), f)
+        s.kind = _draw_kind(cfg, rng)
+        s.texture = yield from _texture_for(rng, s.size_m, float(zs.min() - abs(amplitude[2])), f,
+                                            s.kind)
         surfaces.append(s)
+    n_thin = cfg.knob("thin_structures")
+    if n_thin:
+        for _ in range(int(rng.integers(0, n_thin + 1))):
+            s = _thin_structure(cfg, rng, K_inv, d_far, d_near, z_back)
+            s.texture = yield from _texture_for(rng, s.size_m, s.centre[2] - abs(s.amplitude[2]),
+                                                f, s.kind)
+            surfaces.append(s)
     return SceneLayout(surfaces)
+
+
+def _thin_structure(cfg: SimConfig, rng: np.random.Generator, K_inv: np.ndarray, d_far: float,
+                    d_near: float, z_back: float) -> Surface:
+    """A fronto-parallel strip 2–6 px wide and 25–80 % of the image height long: mostly
+    near-vertical (a pole), else near-horizontal (a wire) or oblique; drifting like a surface,
+    held inside the depth range. Texture: a flat colour with faint noise, or natural."""
+    f, b = cfg.focal_px, cfg.baseline_m
+    z = f * b / rng.uniform(d_far, d_near)
+    width_px = rng.uniform(2.0, 6.0)
+    length_px = rng.uniform(0.25, 0.8) * cfg.height
+    r = rng.random()
+    if r < 0.6:
+        roll = rng.uniform(-0.15, 0.15)
+    elif r < 0.85:
+        roll = np.pi / 2 + rng.uniform(-0.15, 0.15)
+    else:
+        roll = rng.uniform(-np.pi / 2, np.pi / 2)
+    u = rng.uniform(0.05, 0.95) * cfg.width
+    v = rng.uniform(0.2, 0.8) * cfg.height
+    direction = rng.normal(size=3) * np.array([1.0, 0.6, 0.4])
+    direction /= np.linalg.norm(direction)
+    period = rng.uniform(6.0, 16.0)
+    amplitude = direction * cfg.drift_m_per_s * period / (2 * np.pi)
+    room = z_back - cfg.min_depth_m
+    amplitude[2] = np.clip(amplitude[2], -0.25 * room, 0.25 * room)
+    near_lim = cfg.min_depth_m + 0.02 * room + abs(amplitude[2])
+    far_lim = z_back - 0.05 * room - abs(amplitude[2])
+    # the corners of a fronto-parallel rectangle share its centre's depth
+    z = float(np.clip(z, near_lim, max(near_lim, far_lim)))
+    centre = z * (K_inv @ np.array([u, v, 1.0]))
+    kind = "low_texture" if rng.random() < 0.6 else "natural"
+    return Surface(np.zeros((1, 1, 3), np.uint8), _rotation(0.0, 0.0, roll), centre,
+                   (width_px * z / f, length_px * z / f), amplitude, period,
+                   rng.uniform(0, 2 * np.pi), kind=kind)

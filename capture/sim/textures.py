@@ -6,6 +6,12 @@ of a coloured 1/f noise field, modulated by fine 1/f luminance noise so that no 
 Natural images have a power spectrum close to 1/f² (amplitude 1/f) and sharp edges at all scales;
 both properties matter for photometric matching: every patch has texture and the texture is not
 periodic.
+
+The other surface kinds are the cases a local matcher (StereoSGBM) gets wrong, for a sim that
+teaches them: ``low_texture`` (a flat colour with very low contrast 1/f noise, 1–4 grey levels),
+``textureless`` (one flat colour), ``gradient`` (a linear or radial ramp between two colours) and
+``repeated`` (stripes, checkers, line grids or dots with a period of 3–20 texels: ambiguous
+matches a period apart). ``surface_texture`` dispatches on the kind.
 """
 
 from __future__ import annotations
@@ -125,3 +131,95 @@ def natural_texture_steps(rng: np.random.Generator, h: int,
     grain = pink_noise(rng, h, w, alpha=0.8)
     img = img * (1.0 + 0.12 * grain[..., None])
     return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _colour(rng: np.random.Generator, lo: float = 0.15, hi: float = 0.85) -> np.ndarray:
+    return rng.uniform(lo, hi, 3).astype(np.float32)
+
+
+def low_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) uint8: a flat colour times (1 + c·1/f noise), c = 0.5 … 1.5 % (1–4 levels)."""
+    colour = _colour(rng)
+    contrast = rng.uniform(0.005, 0.015)
+    noise = pink_noise(rng, h, w, alpha=1.0)
+    return _to_uint8(colour * (1.0 + contrast * noise[..., None]))
+
+
+def textureless(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) uint8 of one flat colour."""
+    return np.broadcast_to(_to_uint8(_colour(rng)), (h, w, 3)).copy()
+
+
+def gradient(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) uint8 ramp between two colours: linear along a random direction (60 %) or
+    radial about a random centre; the ramp spans the whole texture once."""
+    c0, c1 = _colour(rng, 0.1, 0.9), _colour(rng, 0.1, 0.9)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    if rng.random() < 0.6:
+        angle = rng.uniform(0, 2 * np.pi)
+        ramp = np.cos(angle) * xs + np.sin(angle) * ys
+    else:
+        cx, cy = rng.uniform(0, w), rng.uniform(0, h)
+        ramp = np.hypot(xs - cx, ys - cy)
+    ramp -= ramp.min()
+    ramp /= max(float(ramp.max()), 1e-6)
+    return _to_uint8(c0 + (c1 - c0) * ramp[..., None])
+
+
+def _soft_square(phase: np.ndarray, period: float) -> np.ndarray:
+    """Square wave in [0, 1] of ``sin(phase)`` with edges about 1.3 texels wide (anti-aliased)."""
+    return 0.5 + 0.5 * np.clip(np.sin(phase) * (period / 4.0), -1.0, 1.0)
+
+
+REPEATED_PATTERNS = ("stripes", "checker", "grid", "dots")
+
+
+def repeated(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) uint8 periodic pattern of two colours (see REPEATED_PATTERNS): period 3–20
+    texels (log-uniform), at a random angle, half the time near-vertical stripes (the pattern
+    that repeats along a horizontal baseline)."""
+    pattern = REPEATED_PATTERNS[rng.integers(len(REPEATED_PATTERNS))]
+    period = float(np.exp(rng.uniform(np.log(3.0), np.log(20.0))))
+    angle = rng.uniform(-0.3, 0.3) if rng.random() < 0.5 else rng.uniform(-np.pi / 2, np.pi / 2)
+    c0 = _colour(rng, 0.1, 0.9)
+    c1 = np.clip(c0 + rng.choice([-1.0, 1.0], 3) * rng.uniform(0.25, 0.6), 0.05, 0.95)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    ca, sa = np.float32(np.cos(angle)), np.float32(np.sin(angle))
+    k = np.float32(2 * np.pi / period)
+    pa = k * (ca * xs + sa * ys) + rng.uniform(0, 2 * np.pi)
+    pb = k * (-sa * xs + ca * ys) + rng.uniform(0, 2 * np.pi)
+    if pattern == "stripes":
+        t = _soft_square(pa, period)
+    elif pattern == "checker":
+        a, b = _soft_square(pa, period), _soft_square(pb, period)
+        t = a + b - 2 * a * b  # soft XOR
+    elif pattern == "grid":
+        # lines a quarter period wide along both axes (|phase mod 2π| < π/4), soft edges
+        sharp = period / (4.0 * np.sin(np.pi / 4))
+        lines = [np.clip((np.cos(p) - np.cos(np.pi / 4)) * sharp + 0.5, 0.0, 1.0) for p in (pa, pb)]
+        t = np.maximum(*lines)
+    else:  # dots: where both waves are high
+        t = np.clip((np.sin(pa) + np.sin(pb) - 1.0) * (period / 4.0), 0.0, 1.0)
+    return _to_uint8(c0 + (c1 - c0) * t[..., None])
+
+
+def surface_texture_steps(rng: np.random.Generator, kind: str, h: int,
+                          w: int) -> Generator[None, None, np.ndarray]:
+    """(h, w, 3) uint8 texture of a surface kind (config.SURFACE_KINDS), in steps (the cheap
+    kinds take none); "natural" is natural_texture_steps, draw for draw."""
+    if kind == "natural":
+        return (yield from natural_texture_steps(rng, h, w))
+    makers = {"low_texture": low_texture, "textureless": textureless, "gradient": gradient,
+              "repeated": repeated}
+    if kind not in makers:
+        raise ValueError(f"unknown surface kind {kind!r}")  # programming error
+    return makers[kind](rng, h, w)
+
+
+def surface_texture(rng: np.random.Generator, kind: str, h: int, w: int) -> np.ndarray:
+    """surface_texture_steps run to the end."""
+    return run_steps(surface_texture_steps(rng, kind, h, w))
