@@ -120,11 +120,32 @@ def uncertain_l1_loss(warped: Tensor, target: Tensor, log_sigma: Tensor,
 # L_M
 
 
+def _uncertain(log_sigma: Tensor, t_sigma: float | Tensor) -> Tensor:
+    """(B, 1, H, W) bool σ ≥ T_σ; T_σ a float or a tensor broadcastable to log σ (e.g. a
+    per-sample (B, 1, 1, 1) threshold). No gradient."""
+    log_t = math.log(t_sigma) if not isinstance(t_sigma, Tensor) else torch.log(t_sigma)
+    return (log_sigma >= log_t).detach()
+
+
+def mutual_gate_fractions(log_sigma_a: Tensor, log_sigma_b: Tensor,
+                          t_sigma_a: float | Tensor = math.e,
+                          t_sigma_b: float | Tensor | None = None) -> dict[str, Tensor]:
+    """How often each branch of :func:`mutual_loss`'s gate fires: fractions of pixels where
+    both maps are confident ("both"), exactly one is ("one": one map learns from the other),
+    none is ("none": no term). 0-d tensors that sum to 1."""
+    ua = _uncertain(log_sigma_a, t_sigma_a)
+    ub = _uncertain(log_sigma_b, t_sigma_a if t_sigma_b is None else t_sigma_b)
+    f = lambda m: m.float().mean()  # noqa: E731
+    return {"both": f(~ua & ~ub), "one": f(ua ^ ub), "none": f(ua & ub)}
+
+
 def mutual_loss(disp_a: Tensor, log_sigma_a: Tensor, disp_b: Tensor, log_sigma_b: Tensor,
-                t_sigma: float = math.e, uncertainty_aware: bool = True) -> Tensor:
+                t_sigma: float | Tensor = math.e, t_sigma_b: float | Tensor | None = None,
+                uncertainty_aware: bool = True) -> Tensor:
     """Mutual supervision between two disparity maps of the center view, in the same units.
 
-    With σ = e^s and threshold T_σ, per pixel:
+    With σ = e^s and threshold T_σ (``t_sigma``; ``t_sigma_b`` for map b where it differs,
+    e.g. per-map percentile thresholds; floats or tensors broadcastable to the maps), per pixel:
       both confident (σ_a, σ_b < T_σ)   → |D_a − D_b|
       a uncertain, b confident          → |D_a − sg(D_b)|   (b's map is a fixed label)
       b uncertain, a confident          → |D_b − sg(D_a)|
@@ -137,9 +158,8 @@ def mutual_loss(disp_a: Tensor, log_sigma_a: Tensor, disp_b: Tensor, log_sigma_b
         _check_map(name, t, disp_a)
     if not uncertainty_aware:
         return (disp_a - disp_b).abs().mean()
-    log_t = math.log(t_sigma)
-    ua = (log_sigma_a >= log_t).detach()
-    ub = (log_sigma_b >= log_t).detach()
+    ua = _uncertain(log_sigma_a, t_sigma)
+    ub = _uncertain(log_sigma_b, t_sigma if t_sigma_b is None else t_sigma_b)
     both = ~ua & ~ub
     a_learns = ua & ~ub
     b_learns = ub & ~ua
@@ -206,7 +226,7 @@ class MutualLoss(nn.Module):
     def forward(self, disp_a: Tensor, log_sigma_a: Tensor, disp_b: Tensor,
                 log_sigma_b: Tensor) -> Tensor:
         return mutual_loss(disp_a, log_sigma_a, disp_b, log_sigma_b, self.t_sigma,
-                           self.uncertainty_aware)
+                           uncertainty_aware=self.uncertainty_aware)
 
 
 class SmoothnessLoss(nn.Module):

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from online.refine import Refinement
 from rig.errors import ConfigError
 
 # log σ is clamped softly to this range: σ ∈ [e^-6, e^6] covers any photometric residual on
@@ -51,8 +52,15 @@ class NetPreset:
     hourglass_layers: 3D conv layers per hourglass before the deconvs (the table: 4).
     n_hourglass: stacked hourglasses whose output volumes are added (the table: 2).
     upsample: "cost" — trilinear upsampling of the cost volume to D×H×W, regression at full
-        resolution (the paper); "disparity" — regression at 1/4 resolution, bilinear upsampling
-        of disparity ×4 and log σ (fast).
+        resolution (the paper); "disparity" — regression at 1/4 resolution, then the maps are
+        brought to full resolution by the refinement stages, or bilinearly (fast).
+    hourglass_up: "deconv" — stride-2 transposed 3D convs back up in the hourglass (the
+        table); "trilinear" — trilinear ×2 then a 3×3×3 conv. A 3×3 kernel at stride 2
+        overlaps unevenly (the checkerboard of Odena et al. 2016): its period-2 pattern at 1/4
+        resolution was the 8 px grid over the small net's disparity maps.
+    refine: channels of each edge-aware refinement stage (online/refine.py), coarsest first;
+        () = none. Two stages bring the 1/4 maps to full resolution with sub-pixel detail.
+    refine_dilations: the dilated residual blocks of every refinement stage.
     """
 
     name: str
@@ -70,8 +78,21 @@ class NetPreset:
     hourglass_layers: int = 4
     n_hourglass: int = 2
     upsample: str = "cost"
+    hourglass_up: str = "deconv"
+    refine: tuple[int, ...] = ()
+    refine_dilations: tuple[int, ...] = (1, 2, 4, 8, 1)
 
     def __post_init__(self) -> None:
+        if self.hourglass_up not in ("deconv", "trilinear"):
+            raise ConfigError(
+                f"preset {self.name!r}: expected hourglass_up 'deconv' or 'trilinear', "
+                f"got {self.hourglass_up!r}"
+            )
+        if self.refine and (self.upsample != "disparity" or len(self.refine) > 2):
+            raise ConfigError(
+                f"preset {self.name!r}: refinement needs upsample 'disparity' and at most two "
+                f"stages (1/4 → 1/2 → 1), got upsample {self.upsample!r}, refine {self.refine}"
+            )
         if self.upsample not in ("cost", "disparity"):
             raise ConfigError(
                 f"preset {self.name!r}: expected upsample 'cost' or 'disparity', got {self.upsample!r}"
@@ -110,6 +131,9 @@ PRESETS: dict[str, NetPreset] = {
         hourglass_layers=2,
         n_hourglass=2,
         upsample="disparity",
+        hourglass_up="trilinear",
+        refine=(24, 16),
+        refine_dilations=(1, 2, 4, 8, 1),
     ),
 }
 
@@ -226,10 +250,21 @@ def concat_cost_volume(fc: Tensor, fr: Tensor, n_disp: int) -> Tensor:
     return torch.cat([center, right], 1)
 
 
-class Hourglass(nn.Module):
-    """3D hourglass (two stride-2 stages, two deconvs back) with a skip from its input."""
+def _up3d(cin: int, cout: int, mode: str) -> nn.Sequential:
+    """×2 upsampling of a (B, C, D, H, W) volume then BN (no ReLU: a skip is added first)."""
+    if mode == "deconv":
+        conv: list[nn.Module] = [
+            nn.ConvTranspose3d(cin, cout, 3, 2, 1, output_padding=1, bias=False)]
+    else:
+        conv = [nn.Upsample(scale_factor=2.0, mode="trilinear", align_corners=False),
+                nn.Conv3d(cin, cout, 3, padding=1, bias=False)]
+    return nn.Sequential(*conv, nn.BatchNorm3d(cout))
 
-    def __init__(self, cin: int, ch: int, n_layers: int):
+
+class Hourglass(nn.Module):
+    """3D hourglass (two stride-2 stages, two ×2 upsamplings back) with a skip from its input."""
+
+    def __init__(self, cin: int, ch: int, n_layers: int, up: str = "deconv"):
         super().__init__()
         # n_layers convs: the 1st and 3rd (if present) downsample, as in PSMNet's hourglass
         layers = []
@@ -240,14 +275,8 @@ class Hourglass(nn.Module):
             c = ch
         self.down = nn.ModuleList(layers)
         self.n_down = sum(1 for m in layers if m[0].stride[0] == 2)
-        self.up1 = nn.Sequential(
-            nn.ConvTranspose3d(ch, ch, 3, 2, 1, output_padding=1, bias=False),
-            nn.BatchNorm3d(ch),
-        )
-        self.up2 = nn.Sequential(
-            nn.ConvTranspose3d(ch, cin, 3, 2, 1, output_padding=1, bias=False),
-            nn.BatchNorm3d(cin),
-        )
+        self.up1 = _up3d(ch, ch, up)
+        self.up2 = _up3d(ch, cin, up)
 
     def forward(self, x: Tensor) -> Tensor:
         skips = []
@@ -287,7 +316,8 @@ class MultiscopicNet(nn.Module):
             _conv3d_bn(c2, c3), *[_conv3d_bn(c3, c3) for _ in range(n3 - 1)]
         )
         self.hourglasses = nn.ModuleList(
-            Hourglass(c3, p.hourglass_channels, p.hourglass_layers) for _ in range(p.n_hourglass)
+            Hourglass(c3, p.hourglass_channels, p.hourglass_layers, p.hourglass_up)
+            for _ in range(p.n_hourglass)
         )
         self.outputs = nn.ModuleList(
             nn.Sequential(_conv3d_bn(c3, c3), nn.Conv3d(c3, 1, 3, padding=1, bias=False))
@@ -296,6 +326,8 @@ class MultiscopicNet(nn.Module):
         n_cost = p.max_disp if p.upsample == "cost" else p.max_disp // 4
         # the uncertainty head: one 3×3 conv over the (D-channel) cost slice stack
         self.uncertainty = nn.Conv2d(n_cost, 1, 3, padding=1)
+        self.refinement = (Refinement(p.refine, p.refine_dilations, LOG_SIGMA_LIMIT)
+                           if p.refine else None)
         self._init_weights()
         if channels_last:
             for m in (self.conv3d, self.hourglasses, self.outputs):
@@ -315,6 +347,15 @@ class MultiscopicNet(nn.Module):
         # start uncertain-neutral: log σ ≈ 0 everywhere
         nn.init.normal_(self.uncertainty.weight, std=1e-3)
         nn.init.zeros_(self.uncertainty.bias)
+        if self.refinement is not None:
+            # PyTorch's default (fan-in) init for the residual stacks, and zero heads, so that
+            # an untrained refinement passes the coarse maps through unchanged
+            for m in self.refinement.modules():
+                if isinstance(m, nn.Conv2d):
+                    m.reset_parameters()
+            for stage in self.refinement.stages:
+                nn.init.zeros_(stage.head.weight)
+                nn.init.zeros_(stage.head.bias)
 
     def forward(self, center: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         """center, right: (B, 3, H, W) in [0, 1], H and W multiples of ``divisor``.
@@ -344,6 +385,12 @@ class MultiscopicNet(nn.Module):
         # a soft-argmin near 64 px would be quantised to 0.25–0.5 px.
         with torch.autocast(device_type=out.device.type, enabled=False):
             disp, log_sigma = self._regress(out.float().contiguous(), h, w)
+        if self.refinement is not None:
+            disp, log_sigma = self.refinement(disp, log_sigma, center, right)
+            if disp.shape[-2:] != (h, w):  # one stage: 1/2 → full, bilinearly
+                disp = F.interpolate(disp * 2.0, (h, w), mode="bilinear", align_corners=False)
+                log_sigma = F.interpolate(log_sigma, (h, w), mode="bilinear", align_corners=False)
+        log_sigma = LOG_SIGMA_LIMIT * torch.tanh(log_sigma / LOG_SIGMA_LIMIT)
         return disp, log_sigma
 
     def _regress(self, out: Tensor, h: int, w: int) -> tuple[Tensor, Tensor]:
@@ -355,6 +402,10 @@ class MultiscopicNet(nn.Module):
             ).squeeze(1)
             disp = soft_argmin(vol)
             log_sigma = self.uncertainty(vol)
+        elif self.refinement is not None:
+            # regression at 1/4, in px of the 1/4 image; the refinement takes it from there
+            vol = out.squeeze(1)
+            return soft_argmin(vol), self.uncertainty(vol)
         else:
             # regression at 1/4: disparity in quarter-px units → ×4 px, then upsample the map
             vol = out.squeeze(1)
@@ -364,7 +415,6 @@ class MultiscopicNet(nn.Module):
             log_sigma = F.interpolate(
                 self.uncertainty(vol), (h, w), mode="bilinear", align_corners=False
             )
-        log_sigma = LOG_SIGMA_LIMIT * torch.tanh(log_sigma / LOG_SIGMA_LIMIT)
         return disp, log_sigma
 
 

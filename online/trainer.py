@@ -151,7 +151,12 @@ class Trainer:
         sides = [v for v in images if v != "center"]
         views = loss_views(sides, self.cfg.loss.mode)
         outputs = self._outputs(images, views)
-        return multiscopic_loss(images, outputs, scales, self.cfg.loss)
+        proxy = None
+        if "proxy" in batch and self.cfg.loss.w_proxy > 0:
+            proxy = (batch["proxy"].to(self.device).float(),
+                     batch["proxy_keep"].to(self.device).bool())
+        return multiscopic_loss(images, outputs, scales, self.cfg.loss, step=self.step_count,
+                                proxy=proxy)
 
     def _all_agree_finite(self, ok: bool) -> bool:
         """Under DDP every rank must take the same branch (or the all-reduce hangs)."""
@@ -167,7 +172,8 @@ class Trainer:
 
     def step(self, batch: dict) -> dict[str, float]:
         """One optimizer step on ``batch`` = {"images": {view: (B, 3, H, W)}, "scales":
-        {view: (B,)}}. Returns the loss terms as floats and "skipped" (1.0 if the loss or
+        {view: (B,)}} and optionally "proxy" (B, 1, H, W) reference px with "proxy_keep"
+        (B, 1, H, W) bool (online/proxy.py; used when ``loss.w_proxy > 0``). Returns the loss terms as floats and "skipped" (1.0 if the loss or
         the gradients were non-finite: no update, ``skipped_steps`` += 1)."""
         self.net.train()
         if self.cfg.freeze_bn:

@@ -1,0 +1,230 @@
+"""Train the shipped default weights (online/weights/small.pt): a resumable curriculum on the
+built-in sim plus self-supervised steps on real triplets (their ground truth never used).
+
+Every stage draws random crops (identical across views) from scenes held in memory, each with
+its multiscopic SGBM proxy computed once (online/proxy.py). Training uses only the
+self-supervised loss + proxy term; ground truth is read only to print a validation EPE every
+``--eval-every`` steps (on sim scenes of a seed never used for training, and on the real
+triplets), which is logged, never used to choose a checkpoint.
+
+    python -m benchmarks.train_default --out /tmp/rigd_default --hours 2
+    python -m benchmarks.train_default --out /tmp/rigd_default --resume   # after a stop
+
+Stages (``--stages``, step boundaries): sim 320×240 + real triplets at step 1, then sim
+640×480 (+ the hard sim when available) + real triplets at steps 1 and 2. Log: OUT/log.jsonl,
+checkpoints OUT/last.pt (every ``--checkpoint-every`` steps, atomic) and OUT/step_N.pt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from online.checkpoint import load_checkpoint, save_checkpoint
+from online.metrics import disparity_metrics
+from online.multiscopic import LossConfig
+from online.proxy import ProxyConfig, multiscopic_proxy, proxy_stats
+from online.trainer import TrainConfig, Trainer
+
+SHARED = Path(os.environ.get("RIGD_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+@dataclass
+class Scene:
+    """One training scene in memory: uint8 views, baseline scales, proxy, optional GT (for
+    validation prints only)."""
+
+    name: str
+    images: dict[str, np.ndarray]
+    scales: dict[str, float]
+    proxy: np.ndarray
+    keep: np.ndarray
+    gt: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+
+
+def scene_from_multiview(mv, name: str, max_disp: int, keep_gt: bool) -> Scene:
+    views = [v for v in ("left", "center", "right") if v in mv.images]
+    images = {v: np.ascontiguousarray(mv.images[v]) for v in views}
+    scales = {v: (float(mv.scale(v)) if v != "center" else 1.0) for v in views}
+    proxy, keep = multiscopic_proxy(images, scales, ProxyConfig(max_disp=max_disp))
+    gt = mv.gt_disparity.astype(np.float32) if mv.gt_disparity is not None else None
+    return Scene(name, images, scales, proxy, keep, gt if keep_gt else None,
+                 proxy_stats(proxy, keep, gt))
+
+
+def sim_scenes(n: int, width: int, height: int, focal: float, seed: int, hard: bool) -> list[Scene]:
+    from capture.sim import SimConfig, SimRig
+
+    kw = dict(width=width, height=height, focal_px=focal, seed=seed, relayout_every=1)
+    if hard:
+        try:
+            cfg = SimConfig(**kw, realism=1.0)
+        except TypeError:  # the hard sim is not there yet
+            return []
+    else:
+        cfg = SimConfig(**kw)
+    rig = SimRig(cfg)
+    out = []
+    for i in range(n):
+        mv = rig.capture()
+        out.append(scene_from_multiview(mv, f"sim{width}-{seed}-{i}", 64, keep_gt=True))
+    return out
+
+
+def real_triplets(step: int) -> list[Scene]:
+    """The shared Middlebury triplets (views ``step`` apart); GT kept for validation only."""
+    from capture.datasets import load_middlebury, middlebury_scenes
+
+    if not SHARED.is_dir():
+        return []
+    out = []
+    for d in middlebury_scenes(SHARED):
+        try:
+            mv = load_middlebury(d, step=step)
+        except Exception:  # noqa: BLE001 — a scene without views that far apart
+            continue
+        out.append(scene_from_multiview(mv, f"mb-{d.name}-s{step}", 64, keep_gt=True))
+    return out
+
+
+def sample_batch(scenes: list[Scene], batch: int, crop: tuple[int, int],
+                 rng: np.random.Generator) -> dict:
+    """A batch of random crops (one window for every view, the proxy and the keep mask);
+    horizontal flips swap left and right (a mirrored rig is a rig)."""
+    ch, cw = crop
+    imgs: dict[str, list] = {"left": [], "center": [], "right": []}
+    proxies, keeps, sc_l, sc_r = [], [], [], []
+    for _ in range(batch):
+        s = scenes[int(rng.integers(len(scenes)))]
+        h, w = s.proxy.shape
+        y = int(rng.integers(0, h - ch + 1))
+        x = int(rng.integers(0, w - cw + 1))
+        win = (slice(y, y + ch), slice(x, x + cw))
+        views = {v: s.images[v][win] for v in ("left", "center", "right")}
+        p, k = s.proxy[win], s.keep[win]
+        sl, sr = s.scales["left"], s.scales["right"]
+        if rng.random() < 0.5:
+            views = {"left": views["right"][:, ::-1], "center": views["center"][:, ::-1],
+                     "right": views["left"][:, ::-1]}
+            p, k, sl, sr = p[:, ::-1], k[:, ::-1], sr, sl
+        for v in imgs:
+            imgs[v].append(torch.from_numpy(np.ascontiguousarray(views[v])).permute(2, 0, 1))
+        proxies.append(torch.from_numpy(np.ascontiguousarray(p))[None])
+        keeps.append(torch.from_numpy(np.ascontiguousarray(k))[None])
+        sc_l.append(sl)
+        sc_r.append(sr)
+    return {
+        "images": {v: torch.stack(t).float().div_(255.0).contiguous() for v, t in imgs.items()},
+        "scales": {"left": torch.tensor(sc_l), "right": torch.tensor(sc_r)},
+        "proxy": torch.stack(proxies), "proxy_keep": torch.stack(keeps),
+    }
+
+
+def validate(trainer: Trainer, scenes: list[Scene]) -> dict[str, float]:
+    """Mean EPE / Bad-2 of the center–right prediction over ``scenes`` (GT > 0 pixels)."""
+    epe, bad2 = [], []
+    for s in scenes:
+        t = {v: torch.from_numpy(s.images[v]).permute(2, 0, 1).float().div(255)[None]
+             for v in ("center", "right")}
+        d = trainer.predict(t)["right"][0][0, 0].numpy() / s.scales["right"]
+        m = disparity_metrics(d, s.gt)
+        epe.append(m["epe"])
+        bad2.append(m["bad2"])
+    return {"epe": float(np.mean(epe)), "bad2": float(np.mean(bad2))}
+
+
+def lr_at(step: int, total: int, lr: float, lr_min: float, warmup: int = 200) -> float:
+    """Linear warm-up, then cosine decay to ``lr_min`` at ``total``."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    t = min(1.0, (step - warmup) / max(1, total - warmup))
+    return lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * t))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="run folder (outside the repository)")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    ap.add_argument("--init", default=None, help="start from these weights (no optimizer state)")
+    ap.add_argument("--steps", type=int, default=12000)
+    ap.add_argument("--hours", type=float, default=None, help="stop after this wall time")
+    ap.add_argument("--stage2-at", type=int, default=3000, help="first step of the 640×480 stage")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr-min", type=float, default=5e-5)
+    ap.add_argument("--w-proxy", type=float, default=0.2)
+    ap.add_argument("--full-res-from", type=int, default=1500)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--checkpoint-every", type=int, default=100)
+    ap.add_argument("--eval-every", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    loss = LossConfig(w_proxy=args.w_proxy, full_res_from_step=args.full_res_from)
+    cfg = TrainConfig(preset="small", lr=args.lr, batch=args.batch, loss=loss)
+    trainer = Trainer(cfg, device="cpu")
+    if args.resume and (out / "last.pt").exists():
+        load_checkpoint(out / "last.pt", trainer)
+    elif args.init:
+        load_checkpoint(Path(args.init), trainer)
+    print(f"start at step {trainer.step_count}", flush=True)
+
+    t0 = time.monotonic()
+    real1, real2 = real_triplets(1), real_triplets(2)
+    val_sim = sim_scenes(6, 640, 480, 560.0, seed=777, hard=False)
+    stage1 = sim_scenes(300, 320, 240, 280.0, seed=3, hard=False) + real1
+    print(f"scenes ready in {time.monotonic() - t0:.0f} s: stage1 {len(stage1)}, real "
+          f"{len(real1)}+{len(real2)}", flush=True)
+    for s in real1 + real2 + val_sim[:2]:
+        print(f"proxy {s.name}: " + " ".join(f"{k} {v:.3f}" for k, v in s.stats.items()),
+              flush=True)
+    stage2: list[Scene] | None = None
+    rng = np.random.default_rng(args.seed + trainer.step_count)
+    log = (out / "log.jsonl").open("a")
+    t_start = time.monotonic()
+    while trainer.step_count < args.steps:
+        step = trainer.step_count
+        if args.hours and time.monotonic() - t_start > args.hours * 3600:
+            break
+        if step >= args.stage2_at and stage2 is None:
+            stage2 = (sim_scenes(200, 640, 480, 560.0, seed=1, hard=False)
+                      + sim_scenes(200, 640, 480, 560.0, seed=11, hard=True) + real1 + real2)
+            print(f"stage 2: {len(stage2)} scenes", flush=True)
+        scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (192, 320))
+        lr = lr_at(step, args.steps, args.lr, args.lr_min)
+        for g in trainer.optimizer.param_groups:
+            g["lr"] = lr
+        t = time.monotonic()
+        terms = trainer.step(sample_batch(scenes, args.batch, crop, rng))
+        rec = {"step": trainer.step_count, "lr": lr, "dt": time.monotonic() - t, **terms}
+        if trainer.step_count % args.eval_every == 0:
+            rec["val_sim"] = validate(trainer, val_sim)
+            rec["val_real"] = validate(trainer, real1)
+            print(f"step {trainer.step_count}: sim EPE {rec['val_sim']['epe']:.3f} "
+                  f"Bad-2 {rec['val_sim']['bad2']:.2f} | real EPE {rec['val_real']['epe']:.3f} "
+                  f"Bad-2 {rec['val_real']['bad2']:.2f} | total {terms['total']:.4f} "
+                  f"proxy {terms.get('proxy', 0):.3f} dt {rec['dt']:.2f}", flush=True)
+        log.write(json.dumps(rec) + "\n")
+        log.flush()
+        if trainer.step_count % args.checkpoint_every == 0:
+            save_checkpoint(out / "last.pt", trainer)
+        if trainer.step_count % 1000 == 0:
+            save_checkpoint(out / f"step_{trainer.step_count}.pt", trainer)
+    save_checkpoint(out / "last.pt", trainer)
+    print(f"saved {out / 'last.pt'} at step {trainer.step_count}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,99 @@
+"""Multiscopic proxy labels: StereoSGBM disparities that a three-camera rig can cross-check.
+
+Beyond the paper (Tonioni et al. ICCV 2017, Aleotti et al. ECCV 2020: distil a classical
+matcher's confident pixels). A pair gives one SGBM map and its own left–right check; a rig
+with a view on each side of the center gives two independent maps of the SAME center view:
+
+    D_r  = SGBM(center → right)                                    (px of the right baseline)
+    D_l  = mirror(SGBM(mirror(center) → mirror(left)))             (px of the left baseline)
+    keep = LR-valid(D_r) ∧ LR-valid(D_l) ∧ |D_r / s_r − D_l / s_l| ≤ tol      (reference px)
+    proxy = (D_r / s_r + D_l / s_l) / 2  on ``keep``, 0 elsewhere
+
+A wrong SGBM match (a repeated pattern, a textureless patch, an occlusion on one side) rarely
+lands on the same wrong disparity from the other side, so the agreement mask keeps what both
+agree on, with a fraction of the error of either. The network then learns from those pixels
+(:func:`proxy_loss`) and fills the rest from the photometric, mutual and smoothness terms.
+
+Images: (H, W, 3) uint8 RGB. Maps: (H, W) float32 px of the reference baseline; masks bool.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from online.sgbm import sgbm_disparity
+
+
+@dataclass(frozen=True)
+class ProxyConfig:
+    """max_disp: SGBM's search range in px of the widest pair (rounded up to 16).
+    tolerance_px: largest |D_r/s_r − D_l/s_l| kept, in reference px. block: SGBM window."""
+
+    max_disp: int = 64
+    tolerance_px: float = 1.0
+    block: int = 5
+
+
+def sgbm_left(center: np.ndarray, left: np.ndarray, max_disp: int, block: int = 5) -> np.ndarray:
+    """SGBM disparity of the center view against the view to its LEFT (I_c(u) ≈ I_l(u + D)),
+    by mirroring both images (the left view becomes a right view) and mirroring back.
+    Invalid pixels (failed SGBM's left–right check) are 0."""
+    d = sgbm_disparity(center[:, ::-1].copy(), left[:, ::-1].copy(), max_disp, block, fill=False)
+    return d[:, ::-1].copy()
+
+
+def multiscopic_proxy(images: dict[str, np.ndarray], scales: dict[str, float],
+                      cfg: ProxyConfig = ProxyConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """(proxy (H, W) float32 reference px, keep (H, W) bool) of the center view; see the
+    module docstring. With only one of left/right the proxy is that pair's LR-checked SGBM map
+    (no cross-check is possible). images: view → (H, W, 3) uint8; scales: view → s_k."""
+    if "center" not in images:
+        raise ValueError(f"images: expected a 'center' view, got {sorted(images)}")
+    center = images["center"]
+    maps = []
+    if "right" in images:
+        s = float(scales.get("right", 1.0))
+        d = sgbm_disparity(center, images["right"], cfg.max_disp, cfg.block, fill=False)
+        maps.append((d / s, d > 0))
+    if "left" in images:
+        s = float(scales.get("left", 1.0))
+        d = sgbm_left(center, images["left"], cfg.max_disp, cfg.block)
+        maps.append((d / s, d > 0))
+    if not maps:
+        raise ValueError(f"images: expected a 'left' or 'right' view, got {sorted(images)}")
+    if len(maps) == 1:
+        d, ok = maps[0]
+        return np.where(ok, d, 0.0).astype(np.float32), ok
+    (dr, okr), (dl, okl) = maps
+    keep = okr & okl & (np.abs(dr - dl) <= cfg.tolerance_px)
+    proxy = np.where(keep, 0.5 * (dr + dl), 0.0).astype(np.float32)
+    return proxy, keep
+
+
+def proxy_stats(proxy: np.ndarray, keep: np.ndarray, gt: np.ndarray | None) -> dict[str, float]:
+    """Density (fraction of pixels kept) and, against ground truth where it is known (> 0),
+    the proxy's EPE and Bad-1 (% of kept pixels off by > 1 px)."""
+    out = {"density": float(keep.mean())}
+    if gt is not None:
+        m = keep & (gt > 0)
+        if m.any():
+            err = np.abs(proxy[m] - gt[m])
+            out["epe"] = float(err.mean())
+            out["bad1"] = float((err > 1.0).mean() * 100.0)
+    return out
+
+
+def proxy_loss(disp: Tensor, proxy: Tensor, keep: Tensor, eps: float = 0.1) -> Tensor:
+    """Robust (Charbonnier) L1 on the kept pixels: mean over kept pixels of
+    √((D − P)² + ε²) − ε. disp, proxy: (B, 1, H, W) reference px; keep: (B, 1, H, W) bool.
+    0 (with a gradient path) when no pixel is kept."""
+    if disp.shape != proxy.shape or disp.shape != keep.shape:
+        raise ValueError(f"proxy: expected disp, proxy and keep of one shape, got "
+                         f"{tuple(disp.shape)}, {tuple(proxy.shape)}, {tuple(keep.shape)}")
+    m = keep.to(disp.dtype)
+    r = torch.sqrt((disp - proxy) ** 2 + eps * eps) - eps
+    return (r * m).sum() / m.sum().clamp_min(1.0)

@@ -1,0 +1,105 @@
+"""Edge-aware residual refinement: sub-pixel disparity and a structured log σ at 1/2 and full
+resolution, from a coarse (1/4) estimate, guided by the center image.
+
+The coarse cost volume of the ``small`` preset has one disparity slice per 4 px; its
+soft-argmin, upsampled, is blurred across depth edges and carries no sub-pixel detail. Each
+refinement stage (StereoNet, Khamis et al. ECCV 2018; the warped right image as a match cue as
+in HITNet, Tankovich et al. CVPR 2021) doubles the resolution of the maps and predicts a
+residual from what a matcher can see at that scale:
+
+    input  = [ D / D_norm,  s / S_LIMIT,  I_c,  I_r(u − D),  |I_c − I_r(u − D)| ]   (11 ch)
+    output = D + ΔD (≥ 0),  s + Δs
+
+A dilated residual conv stack (receptive field ≈ 2·Σ dilations + 3 px) sees the image edges
+(where D may jump) and the local photometric error of the current D (which says which way to
+move it). The head starts at zero, so an untrained stage passes its input through.
+
+Shapes: disparity and log σ (B, 1, h, w) px of the level's own resolution; images
+(B, 3, H, W) in [0, 1] at full resolution (pooled here to the level).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from online.warp import sample_shifted
+
+# Inputs are brought to order 1: disparities are divided by this (px at the level).
+DISP_NORM = 16.0
+
+
+class _DilatedBlock(nn.Module):
+    """conv3×3 (dilated) → LeakyReLU → conv3×3, added to the input. No normalisation: the
+    stage runs at batch 1 online, where BatchNorm statistics are noise."""
+
+    def __init__(self, ch: int, dilation: int):
+        super().__init__()
+        self.a = nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation)
+        self.b = nn.Conv2d(ch, ch, 3, padding=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.leaky_relu(x + self.b(F.leaky_relu(self.a(x), 0.2)), 0.2)
+
+
+class RefineStage(nn.Module):
+    """One refinement stage at a fixed resolution (see the module docstring)."""
+
+    IN_CHANNELS = 11
+
+    def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float):
+        super().__init__()
+        self.limit = log_sigma_limit
+        self.stem = nn.Conv2d(self.IN_CHANNELS, ch, 3, padding=1)
+        self.blocks = nn.Sequential(*[_DilatedBlock(ch, d) for d in dilations])
+        self.head = nn.Conv2d(ch, 2, 3, padding=1)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, disp: Tensor, log_sigma: Tensor, center: Tensor,
+                right: Tensor) -> tuple[Tensor, Tensor]:
+        """disp, log_sigma: (B, 1, h, w) at this level; center, right: (B, 3, h, w) images at
+        this level. Returns the refined (disp ≥ 0, log σ), same shapes."""
+        warped = sample_shifted(right, -disp)
+        x = torch.cat([disp / DISP_NORM, log_sigma / self.limit, center * 2.0 - 1.0,
+                       warped * 2.0 - 1.0, (center - warped).abs()], 1)
+        res = self.head(self.blocks(F.leaky_relu(self.stem(x), 0.2)))
+        return F.relu(disp + res[:, :1]), log_sigma + res[:, 1:]
+
+
+def upsample2(disp: Tensor, log_sigma: Tensor) -> tuple[Tensor, Tensor]:
+    """×2 bilinear upsampling of (B, 1, h, w) maps; disparity values are doubled (px of the
+    finer level). ``align_corners=False`` keeps pixel centres where they belong at every
+    level (``True`` would shift the map by up to half a pixel at the borders)."""
+    up = F.interpolate(torch.cat([disp * 2.0, log_sigma], 1), scale_factor=2.0,
+                       mode="bilinear", align_corners=False)
+    return up[:, :1], up[:, 1:]
+
+
+class Refinement(nn.Module):
+    """Stages that double the resolution of (B, 1, h, w) coarse maps each: n stages give
+    (B, 1, 2^n·h, 2^n·w), at most the images' (B, 3, H, W) size.
+
+    channels: one entry per stage, coarsest first; dilations: the stack of every stage.
+    """
+
+    def __init__(self, channels: tuple[int, ...], dilations: tuple[int, ...],
+                 log_sigma_limit: float):
+        super().__init__()
+        self.stages = nn.ModuleList(RefineStage(c, dilations, log_sigma_limit) for c in channels)
+
+    @property
+    def factor(self) -> int:
+        """Resolution ratio between the input maps and the output (2 per stage)."""
+        return 2 ** len(self.stages)
+
+    def forward(self, disp: Tensor, log_sigma: Tensor, center: Tensor,
+                right: Tensor) -> tuple[Tensor, Tensor]:
+        for stage in self.stages:
+            disp, log_sigma = upsample2(disp, log_sigma)
+            k = center.shape[-1] // disp.shape[-1]  # the level's pooling factor
+            c = F.avg_pool2d(center, k) if k > 1 else center
+            r = F.avg_pool2d(right, k) if k > 1 else right
+            disp, log_sigma = stage(disp, log_sigma, c, r)
+        return disp, log_sigma
