@@ -3,7 +3,9 @@ OpenCV StereoSGBM on the same images (the baseline every ratio is against, same 
 
 - forward: one center–right pair, eval mode, no grad (what inference costs);
 - step: one three-view sample (center–right and center–left pairs, B = 1) through the full
-  multiscopic loss, backward and Adam — what one online fine-tuning step costs;
+  multiscopic loss with the full-resolution level and the proxy term (the proxy itself is
+  computed once per scene, not per step), backward and Adam — what one online fine-tuning
+  step costs; the small preset's coarse part alone (no refinement) is a row of its own;
 - variants: fp32 (NCDHW), fp32 + channels_last_3d, bf16 autocast + channels_last_3d (the
   default on CPU; the disparity regression stays fp32);
 - accuracy of bf16: the small preset is trained briefly on sim scenes in fp32, then the same
@@ -22,13 +24,16 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
 
 from benchmarks.common import report
 from online.metrics import disparity_metrics
-from online.network import MultiscopicNet, count_parameters, match
+from online.multiscopic import LossConfig
+from online.network import MultiscopicNet, NetPreset, count_parameters, get_preset, match
+from online.proxy import multiscopic_proxy
 from online.sgbm import sgbm_disparity
 from online.trainer import TrainConfig, Trainer
 
@@ -65,17 +70,30 @@ def _tensors(mv) -> dict[str, torch.Tensor]:
             for v, im in mv.images.items()}
 
 
-def _trainer(preset: str, cl: bool, bf16: bool) -> Trainer:
+# the small preset's coarse part alone (1/4-resolution regression, bilinear ×4, deconvs): the
+# network before the refinement stages, to show what they cost
+SMALL_COARSE = replace(get_preset("small"), name="small", refine=(), hourglass_up="deconv")
+
+
+def _trainer(preset: str | NetPreset, cl: bool, bf16: bool) -> Trainer:
     torch.manual_seed(0)
     net = MultiscopicNet(preset, channels_last=cl)
-    return Trainer(TrainConfig(preset=preset, cpu_bf16=bf16), net=net, device="cpu")
+    name = preset if isinstance(preset, str) else preset.name
+    # the step of late training and of fine-tuning: full resolution in the loss pyramid and
+    # the proxy term on (the most a step costs)
+    loss = LossConfig(full_res_from_step=0, w_proxy=0.2)
+    return Trainer(TrainConfig(preset=name, cpu_bf16=bf16, loss=loss), net=net, device="cpu")
 
 
-def bench_net(preset: str, variant: str, mv, repeat: int, step: bool, warmup: int = 1) -> dict:
+def bench_net(preset: str | NetPreset, variant: str, mv, repeat: int, step: bool,
+              warmup: int = 1) -> dict:
     cl, bf16 = VARIANTS[variant]
     tr = _trainer(preset, cl, bf16)
     images = _tensors(mv)
-    batch = {"images": images, "scales": {"left": torch.ones(1), "right": torch.ones(1)}}
+    proxy, keep = multiscopic_proxy(mv.images, {"left": 1.0, "right": 1.0})
+    batch = {"images": images, "scales": {"left": torch.ones(1), "right": torch.ones(1)},
+             "proxy": torch.from_numpy(proxy)[None, None],
+             "proxy_keep": torch.from_numpy(keep)[None, None]}
 
     def fwd():
         tr.predict({"center": images["center"], "right": images["right"]})
@@ -133,9 +151,11 @@ def main() -> None:
         base = sg["min_s"]
         rows.append(["sgbm", f"{h}x{w}", "opencv", base, sg["cpu_s"], "", "", 1.0, "", ""])
         small_variants = ["bf16+cl3d"] if args.quick else list(VARIANTS)
-        for variant in small_variants:
-            res = bench_net("small", variant, mv, repeat, step=True)
-            rows.append(["small", f"{h}x{w}", variant, res["forward"]["min_s"],
+        runs = [("small", v, "small") for v in small_variants]
+        runs.append(("small (coarse part only)", "bf16+cl3d", SMALL_COARSE))
+        for label, variant, preset in runs:
+            res = bench_net(preset, variant, mv, repeat, step=True)
+            rows.append([label, f"{h}x{w}", variant, res["forward"]["min_s"],
                          res["forward"]["cpu_s"], res["step"]["min_s"], res["step"]["cpu_s"],
                          res["forward"]["min_s"] / base, res["step"]["min_s"] / base,
                          res["params"]])

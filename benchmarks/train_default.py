@@ -22,46 +22,32 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from online.adapt import ProxiedScene, sample_batch
 from online.checkpoint import load_checkpoint, save_checkpoint
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
-from online.proxy import ProxyConfig, multiscopic_proxy, proxy_stats
+from online.proxy import ProxyConfig, proxy_stats
 from online.trainer import TrainConfig, Trainer
 
 SHARED = Path(os.environ.get("RIGD_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
-@dataclass
-class Scene:
-    """One training scene in memory: uint8 views, baseline scales, proxy, optional GT (for
-    validation prints only)."""
-
-    name: str
-    images: dict[str, np.ndarray]
-    scales: dict[str, float]
-    proxy: np.ndarray
-    keep: np.ndarray
-    gt: np.ndarray | None = None
-    stats: dict = field(default_factory=dict)
-
-
-def scene_from_multiview(mv, name: str, max_disp: int, keep_gt: bool) -> Scene:
-    views = [v for v in ("left", "center", "right") if v in mv.images]
-    images = {v: np.ascontiguousarray(mv.images[v]) for v in views}
-    scales = {v: (float(mv.scale(v)) if v != "center" else 1.0) for v in views}
-    proxy, keep = multiscopic_proxy(images, scales, ProxyConfig(max_disp=max_disp))
+def scene_from_multiview(mv, name: str, max_disp: int = 64) -> ProxiedScene:
+    """The scene with its proxy; GT (validation prints only) and the proxy's accuracy in
+    ``extra``."""
+    s = ProxiedScene.from_multiview(mv, name, ProxyConfig(max_disp=max_disp))
     gt = mv.gt_disparity.astype(np.float32) if mv.gt_disparity is not None else None
-    return Scene(name, images, scales, proxy, keep, gt if keep_gt else None,
-                 proxy_stats(proxy, keep, gt))
+    s.extra = {"gt": gt, "stats": proxy_stats(s.proxy, s.keep, gt)}
+    return s
 
 
-def sim_scenes(n: int, width: int, height: int, focal: float, seed: int, hard: bool) -> list[Scene]:
+def sim_scenes(n: int, width: int, height: int, focal: float, seed: int,
+               hard: bool) -> list[ProxiedScene]:
     from capture.sim import SimConfig, SimRig
 
     kw = dict(width=width, height=height, focal_px=focal, seed=seed, relayout_every=1)
@@ -76,11 +62,11 @@ def sim_scenes(n: int, width: int, height: int, focal: float, seed: int, hard: b
     out = []
     for i in range(n):
         mv = rig.capture()
-        out.append(scene_from_multiview(mv, f"sim{width}-{seed}-{i}", 64, keep_gt=True))
+        out.append(scene_from_multiview(mv, f"sim{width}-{seed}-{i}"))
     return out
 
 
-def real_triplets(step: int) -> list[Scene]:
+def real_triplets(step: int) -> list[ProxiedScene]:
     """The shared Middlebury triplets (views ``step`` apart); GT kept for validation only."""
     from capture.datasets import load_middlebury, middlebury_scenes
 
@@ -92,51 +78,18 @@ def real_triplets(step: int) -> list[Scene]:
             mv = load_middlebury(d, step=step)
         except Exception:  # noqa: BLE001 — a scene without views that far apart
             continue
-        out.append(scene_from_multiview(mv, f"mb-{d.name}-s{step}", 64, keep_gt=True))
+        out.append(scene_from_multiview(mv, f"mb-{d.name}-s{step}"))
     return out
 
 
-def sample_batch(scenes: list[Scene], batch: int, crop: tuple[int, int],
-                 rng: np.random.Generator) -> dict:
-    """A batch of random crops (one window for every view, the proxy and the keep mask);
-    horizontal flips swap left and right (a mirrored rig is a rig)."""
-    ch, cw = crop
-    imgs: dict[str, list] = {"left": [], "center": [], "right": []}
-    proxies, keeps, sc_l, sc_r = [], [], [], []
-    for _ in range(batch):
-        s = scenes[int(rng.integers(len(scenes)))]
-        h, w = s.proxy.shape
-        y = int(rng.integers(0, h - ch + 1))
-        x = int(rng.integers(0, w - cw + 1))
-        win = (slice(y, y + ch), slice(x, x + cw))
-        views = {v: s.images[v][win] for v in ("left", "center", "right")}
-        p, k = s.proxy[win], s.keep[win]
-        sl, sr = s.scales["left"], s.scales["right"]
-        if rng.random() < 0.5:
-            views = {"left": views["right"][:, ::-1], "center": views["center"][:, ::-1],
-                     "right": views["left"][:, ::-1]}
-            p, k, sl, sr = p[:, ::-1], k[:, ::-1], sr, sl
-        for v in imgs:
-            imgs[v].append(torch.from_numpy(np.ascontiguousarray(views[v])).permute(2, 0, 1))
-        proxies.append(torch.from_numpy(np.ascontiguousarray(p))[None])
-        keeps.append(torch.from_numpy(np.ascontiguousarray(k))[None])
-        sc_l.append(sl)
-        sc_r.append(sr)
-    return {
-        "images": {v: torch.stack(t).float().div_(255.0).contiguous() for v, t in imgs.items()},
-        "scales": {"left": torch.tensor(sc_l), "right": torch.tensor(sc_r)},
-        "proxy": torch.stack(proxies), "proxy_keep": torch.stack(keeps),
-    }
-
-
-def validate(trainer: Trainer, scenes: list[Scene]) -> dict[str, float]:
+def validate(trainer: Trainer, scenes: list[ProxiedScene]) -> dict[str, float]:
     """Mean EPE / Bad-2 of the center–right prediction over ``scenes`` (GT > 0 pixels)."""
     epe, bad2 = [], []
     for s in scenes:
         t = {v: torch.from_numpy(s.images[v]).permute(2, 0, 1).float().div(255)[None]
              for v in ("center", "right")}
         d = trainer.predict(t)["right"][0][0, 0].numpy() / s.scales["right"]
-        m = disparity_metrics(d, s.gt)
+        m = disparity_metrics(d, s.extra["gt"])
         epe.append(m["epe"])
         bad2.append(m["bad2"])
     return {"epe": float(np.mean(epe)), "bad2": float(np.mean(bad2))}
@@ -187,9 +140,9 @@ def main(argv=None) -> int:
     print(f"scenes ready in {time.monotonic() - t0:.0f} s: stage1 {len(stage1)}, real "
           f"{len(real1)}+{len(real2)}", flush=True)
     for s in real1 + real2 + val_sim[:2]:
-        print(f"proxy {s.name}: " + " ".join(f"{k} {v:.3f}" for k, v in s.stats.items()),
+        print(f"proxy {s.name}: " + " ".join(f"{k} {v:.3f}" for k, v in s.extra["stats"].items()),
               flush=True)
-    stage2: list[Scene] | None = None
+    stage2: list[ProxiedScene] | None = None
     rng = np.random.default_rng(args.seed + trainer.step_count)
     log = (out / "log.jsonl").open("a")
     t_start = time.monotonic()
@@ -201,7 +154,7 @@ def main(argv=None) -> int:
             stage2 = (sim_scenes(200, 640, 480, 560.0, seed=1, hard=False)
                       + sim_scenes(200, 640, 480, 560.0, seed=11, hard=True) + real1 + real2)
             print(f"stage 2: {len(stage2)} scenes", flush=True)
-        scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (192, 320))
+        scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (160, 320))
         lr = lr_at(step, args.steps, args.lr, args.lr_min)
         for g in trainer.optimizer.param_groups:
             g["lr"] = lr

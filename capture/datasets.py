@@ -123,3 +123,42 @@ def middlebury_scenes(data_root: str | Path) -> list[Path]:
         if d.is_dir():
             out += sorted(p for p in d.iterdir() if p.is_dir() and p.name != "map")
     return out
+
+
+def kitti_frames(data_root: str | Path) -> list[Path]:
+    """The KITTI 2015 left images (``training/image_2/*_10.png``) under the shared data root
+    that have a right image and ground truth."""
+    d = Path(data_root) / "kitti2015" / "training"
+    if not d.is_dir():
+        return []
+    return sorted(p for p in (d / "image_2").glob("*_10.png")
+                  if (d / "image_3" / p.name).is_file() and (d / "disp_occ_0" / p.name).is_file())
+
+
+def load_kitti(left_path: str | Path, scale: float = 1.0) -> Multiview:
+    """One KITTI 2015 stereo pair as a two-view Multiview: the left camera is the reference
+    (``center``), the right one ``right``; ground truth from ``disp_occ_0`` (16-bit, value/256
+    px, 0 = unknown), all resized by ``scale`` (disparities scaled with the width; unknown
+    pixels stay unknown: nearest-neighbour for the ground truth)."""
+    left_path = Path(left_path)
+    root = left_path.parent.parent
+    raw = cv2.imread(str(root / "disp_occ_0" / left_path.name), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise DataError(f"KITTI ground truth for {str(left_path)!r} is missing or unreadable")
+    gt = raw.astype(np.float32) / 256.0
+    images = {"center": _imread_rgb(left_path), "right": _imread_rgb(root / "image_3" / left_path.name)}
+    if scale != 1.0:
+        h, w = gt.shape
+        size = (int(round(w * scale)), int(round(h * scale)))
+        images = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA) for k, v in images.items()}
+        gt = cv2.resize(gt, size, interpolation=cv2.INTER_NEAREST) * scale
+    return Multiview(
+        images=images,
+        timestamps_ns=dict.fromkeys(images, 0),
+        positions_m={"center": 0.0, "right": 1.0},
+        rig_kind="dataset",
+        rectified=True,
+        gt_disparity=gt,
+        occlusion={},
+        extra={"dataset": "kitti2015", "scene": left_path.stem, "scale": scale},
+    )

@@ -30,9 +30,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from online.losses import mutual_loss, photometric_loss, smoothness_loss, uncertain_l1_loss
+from online.losses import (
+    mutual_gate_fractions,
+    mutual_loss,
+    photometric_loss,
+    smoothness_loss,
+    uncertain_l1_loss,
+)
+from online.proxy import proxy_loss
 from online.warp import warp_to_center
 from rig.errors import ConfigError
+from rig.views import reference_first
 
 MODES = ("2-images", "3-no-cross", "cross", "cross+mutual", "full")
 
@@ -60,9 +68,34 @@ class LossConfig:
     # (8, 4, 2), 0.93 px with (4,), 2.0 px with (1, 2, 4) — the full-resolution term still
     # dragging it flat). See docs/RESULTS.md.
     pyramid: tuple[int, ...] = (8, 4, 2)
+    # Coarse-to-fine schedule: from this optimizer step on, full resolution (level 1) joins the
+    # pyramid. The pooled levels give the map its structure; the full-resolution photometric
+    # term then teaches the refinement stages sub-pixel detail. None = never (the pyramid
+    # alone); 0 = from the start.
+    full_res_from_step: int | None = 2000
+    # T_σ relative to the σ distribution: a pixel is uncertain when its log σ is at or above
+    # this percentile of the batch's log σ (per map). None = the paper's fixed T_σ (t_sigma).
+    # A fixed e splits nothing once the head has calibrated itself below it (measured: every
+    # pixel "confident" after a few hundred steps, the gate reduced to plain |D_a − D_b|).
+    t_sigma_percentile: float | None = 70.0
+    # Multiscopic proxy distillation (online/proxy.py): weight of the robust L1 to the
+    # cross-checked SGBM labels, at full resolution. 0 = the paper's loss exactly.
+    w_proxy: float = 0.0
+
+    def levels(self, step: int | None) -> tuple[int, ...]:
+        """The pyramid levels at optimizer step ``step`` (None: the configured pyramid)."""
+        late = self.full_res_from_step
+        if step is None or late is None or step < late or 1 in self.pyramid:
+            return self.pyramid
+        return (*self.pyramid, 1)
 
     def __post_init__(self) -> None:
         self.pyramid = tuple(int(p) for p in self.pyramid)
+        if self.t_sigma_percentile is not None and not 0 < self.t_sigma_percentile < 100:
+            raise ConfigError(f"loss t_sigma_percentile: expected in (0, 100) or null, got "
+                              f"{self.t_sigma_percentile}")
+        if self.w_proxy < 0:
+            raise ConfigError(f"loss w_proxy: expected ≥ 0, got {self.w_proxy}")
         if not self.pyramid or any(p < 1 for p in self.pyramid):
             raise ConfigError(f"loss pyramid: expected pooling factors ≥ 1, got {self.pyramid}")
         if self.mode not in MODES:
@@ -86,8 +119,7 @@ class LossConfig:
 def loss_views(available, mode: str) -> list[str]:
     """The side views a mode trains on: "2-images" keeps only the reference (``right`` if
     present, else the first); every other mode all of them."""
-    views = [v for v in ("right", "left", "bottom", "top") if v in available]
-    views += sorted(v for v in available if v not in views)
+    views = reference_first(available)
     if not views:
         raise ValueError("expected at least one side view, got none")
     return views[:1] if mode == "2-images" else views
@@ -104,15 +136,21 @@ def _scale(scales: dict[str, Tensor], view: str, like: Tensor) -> Tensor:
 
 
 def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor, Tensor]],
-                     scales: dict[str, Tensor], cfg: LossConfig) -> dict[str, Tensor]:
+                     scales: dict[str, Tensor], cfg: LossConfig, step: int | None = None,
+                     proxy: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
     """The total loss and its terms (unweighted), see the module docstring, averaged over the
-    pyramid levels ``cfg.pyramid``: at level p the images and log σ are average-pooled by p and
-    the disparities pooled and divided by p (they are in px of the pooled image).
-    Returns {"total", "photo", "unc", "mutual", "smooth"} as 0-d tensors."""
+    pyramid levels ``cfg.levels(step)``: at level p the images and log σ are average-pooled by
+    p and the disparities pooled and divided by p (they are in px of the pooled image).
+
+    proxy: (labels (B, 1, H, W) reference px, keep (B, 1, H, W) bool) from online/proxy.py;
+    with ``cfg.w_proxy > 0`` a "proxy" term (full resolution) joins the total.
+    Returns {"total", "photo", "unc", "mutual", "smooth"} as 0-d tensors, plus "proxy" when
+    used and, in mode "full", the mutual gate's branch fractions "gate_both", "gate_one",
+    "gate_none" (of pixels × pairs, averaged over levels; no gradient)."""
     if "center" not in images:
         raise ValueError(f"images: expected a 'center' view, got {sorted(images)}")
     levels = []
-    for p in cfg.pyramid:
+    for p in cfg.levels(step):
         if p == 1:
             levels.append(_loss_at_level(images, outputs, scales, cfg))
             continue
@@ -123,9 +161,32 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
         out = {k: (F.avg_pool2d(d.float(), p) / p, F.avg_pool2d(s.float(), p))
                for k, (d, s) in outputs.items()}
         levels.append(_loss_at_level(im, out, scales, cfg))
-    if len(levels) == 1:
-        return levels[0]
-    return {k: torch.stack([lv[k] for lv in levels]).mean() for k in levels[0]}
+    terms = levels[0] if len(levels) == 1 else {
+        k: torch.stack([lv[k] for lv in levels]).mean() for k in levels[0]}
+    if cfg.w_proxy > 0 and proxy is not None:
+        labels, keep = proxy
+        views = loss_views(outputs, cfg.mode)
+        terms["proxy"] = torch.stack([
+            proxy_loss(outputs[v][0].float() / _scale(scales, v, outputs[v][0]), labels.float(),
+                       keep) for v in views]).mean()
+        terms["total"] = terms["total"] + cfg.w_proxy * terms["proxy"]
+    return terms
+
+
+def _threshold(log_sigma: Tensor, cfg: LossConfig) -> Tensor | float:
+    """T_σ for a pair of maps, from their log σ side by side (B, 1, H, 2W): the paper's fixed
+    ``cfg.t_sigma``, or e^(the ``cfg.t_sigma_percentile``-th percentile of each sample's log σ
+    over both maps) as a (B, 1, 1, 1) tensor (no gradient). One threshold for both maps keeps
+    the gate's meaning: at a pixel the map with the larger σ is the one that learns."""
+    if cfg.t_sigma_percentile is None:
+        return cfg.t_sigma
+    q = torch.quantile(log_sigma.detach().flatten(1).float(), cfg.t_sigma_percentile / 100.0,
+                       dim=1)
+    # pixels AT the percentile count as confident (a flat σ map, e.g. an untrained head,
+    # must not be all "uncertain"): the threshold sits just above q (1e-4 in log σ, above the
+    # float rounding of the exp/log round trip)
+    q = q + 1e-4
+    return torch.exp(q).view(-1, 1, 1, 1)
 
 
 def _loss_at_level(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor, Tensor]],
@@ -167,12 +228,17 @@ def _loss_at_level(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor, T
         ]).sum(),
     }
     if cfg.uses_mutual and len(views) > 1:
-        pairs = [
-            mutual_loss(ref[a][0], ref[a][1], ref[b][0], ref[b][1], cfg.t_sigma,
-                        uncertainty_aware=cfg.uses_uncertainty)
-            for a, b in combinations(views, 2)
-        ]
+        pairs, gates = [], []
+        for a, b in combinations(views, 2):
+            t = _threshold(torch.cat([ref[a][1], ref[b][1]], -1), cfg)
+            pairs.append(mutual_loss(ref[a][0], ref[a][1], ref[b][0], ref[b][1], t,
+                                     uncertainty_aware=cfg.uses_uncertainty))
+            if cfg.uses_uncertainty:
+                gates.append(mutual_gate_fractions(ref[a][1], ref[b][1], t))
         terms["mutual"] = torch.stack(pairs).mean()
+        if gates:
+            for k in gates[0]:
+                terms[f"gate_{k}"] = torch.stack([g[k] for g in gates]).mean()
     terms["total"] = (cfg.w_photo * terms["photo"] + cfg.w_unc * terms["unc"]
                       + cfg.w_mutual * terms["mutual"] + cfg.w_smooth * terms["smooth"])
     return terms

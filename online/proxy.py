@@ -21,21 +21,31 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
+from online.regions import local_std
 from online.sgbm import sgbm_disparity
 
 
 @dataclass(frozen=True)
 class ProxyConfig:
     """max_disp: SGBM's search range in px of the widest pair (rounded up to 16).
-    tolerance_px: largest |D_r/s_r − D_l/s_l| kept, in reference px. block: SGBM window."""
+    tolerance_px: largest |D_r/s_r − D_l/s_l| kept, in reference px. block: SGBM window.
+    min_texture_std: grey-level std (9×9 box, 0–255) below which a pixel is dropped: where
+    there is no texture both pairs can agree on the same wrong fill. erode: px of erosion of
+    the kept mask (isolated pixels and the rims of SGBM's speckle-filtered blobs go).
+    Measured on 4 hard-sim scenes (seed 4243): Bad-1 of the kept pixels 15.7 % → 8.2 %,
+    density 43 → 35 %; ideal sim 0.37 → 0.11 %; Middlebury 0.78 → 0.69 % at density 69 → 52 %.
+    """
 
     max_disp: int = 64
     tolerance_px: float = 1.0
     block: int = 5
+    min_texture_std: float = 3.0
+    erode: int = 1
 
 
 def sgbm_left(center: np.ndarray, left: np.ndarray, max_disp: int, block: int = 5) -> np.ndarray:
@@ -67,11 +77,24 @@ def multiscopic_proxy(images: dict[str, np.ndarray], scales: dict[str, float],
         raise ValueError(f"images: expected a 'left' or 'right' view, got {sorted(images)}")
     if len(maps) == 1:
         d, ok = maps[0]
+        ok = _reliable(ok, center, cfg)
         return np.where(ok, d, 0.0).astype(np.float32), ok
     (dr, okr), (dl, okl) = maps
-    keep = okr & okl & (np.abs(dr - dl) <= cfg.tolerance_px)
+    keep = _reliable(okr & okl & (np.abs(dr - dl) <= cfg.tolerance_px), center, cfg)
     proxy = np.where(keep, 0.5 * (dr + dl), 0.0).astype(np.float32)
     return proxy, keep
+
+
+def _reliable(keep: np.ndarray, center: np.ndarray, cfg: ProxyConfig) -> np.ndarray:
+    """``keep`` without textureless pixels and eroded by ``cfg.erode`` px (ProxyConfig)."""
+    if cfg.min_texture_std > 0:
+        gray = cv2.cvtColor(center, cv2.COLOR_RGB2GRAY)
+        keep = keep & (local_std(gray, 9) >= cfg.min_texture_std)
+    if cfg.erode > 0:
+        k = np.ones((2 * cfg.erode + 1, 2 * cfg.erode + 1), np.uint8)
+        keep = cv2.erode(keep.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT,
+                         borderValue=0) > 0
+    return keep
 
 
 def proxy_stats(proxy: np.ndarray, keep: np.ndarray, gt: np.ndarray | None) -> dict[str, float]:

@@ -117,7 +117,8 @@ def test_uncertain_view_is_supervised_by_the_confident_one():
     unc = torch.full((1, 1, H, W), 1.5)  # σ > e: uncertain
     conf = torch.zeros(1, 1, H, W)
     t = multiscopic_loss(images, {"right": (dr, conf), "left": (dl, unc)}, scales,
-                         LossConfig(mode="full", w_photo=0, w_unc=0, w_smooth=0, pyramid=(1,)))
+                         LossConfig(mode="full", w_photo=0, w_unc=0, w_smooth=0, pyramid=(1,),
+                                    t_sigma_percentile=None))  # the paper's T_σ = e
     t["total"].backward()
     assert dr.grad is None or dr.grad.abs().sum() == 0  # the confident map is a label
     assert dl.grad.abs().sum() > 0

@@ -1,0 +1,251 @@
+"""The depth the user gets: the learned matcher beside StereoSGBM on every set we have, per
+region type, before and after adaptation (the ``depth`` section of make_results).
+
+Sets: fresh sim scenes of seeds never used in training (the ideal sim, seed 4242, and the hard
+sim, seed 4243: low texture, repeated patterns, thin structures, per-camera photometry), the
+shared Middlebury triplets (views one step apart) and the shared KITTI 2015 frames (two views,
+half size). Methods: the default weights (bf16, as the daemon runs them), StereoSGBM (OpenCV's
+recommended P1/P2, invalid pixels background-filled, as a user would run it), and the default
+weights after adaptation on the set itself (all scenes together, no ground truth: the
+self-supervised loss + the multiscopic proxy, the held-back loss guarding a rollback), with the
+paper's loss alone (proxy weight 0) as the ablation row. Regions: online/regions.py.
+
+    python -m benchmarks.depth_results [--quick] [--weights W] [--out docs/results/depth.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from capture.multiview import Multiview
+from online.adapt import AdaptConfig, ProxiedScene, adapt
+from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+from online.multiscopic import LossConfig
+from online.proxy import ProxyConfig, proxy_stats
+from online.regions import REGIONS, metrics_by_region, region_masks
+from online.sgbm import sgbm_disparity
+from online.trainer import TrainConfig, Trainer
+
+ROOT = Path(__file__).resolve().parent.parent
+SIM_SEED, HARD_SEED = 4242, 4243  # never used in training (benchmarks/train_default.py)
+MAX_DISP = 64
+
+
+def shared_data() -> Path | None:
+    env = os.environ.get("RIGD_DATA")
+    for p in ([Path(env)] if env else []) + [ROOT.parent / "shared" / "data"]:
+        if p.is_dir():
+            return p
+    return None
+
+
+# ------------------------------------------------------------------------------- sets
+
+def sim_set(seed: int, n: int, hard: bool, size=(640, 480)) -> list[Multiview]:
+    from capture.sim import SimConfig, SimRig
+
+    w, h = size
+    cfg = SimConfig(width=w, height=h, focal_px=0.875 * w, seed=seed, relayout_every=1,
+                    realism=1.0 if hard else 0.0)
+    rig = SimRig(cfg)
+    out = []
+    for i in range(n):
+        mv = rig.capture()
+        mv.extra["scene"] = f"{'hard' if hard else 'sim'}-{seed}-{i}"
+        out.append(mv)
+    return out
+
+
+def middlebury_set(root: Path, n: int = 0) -> list[Multiview]:
+    from capture.datasets import load_middlebury, middlebury_scenes
+
+    scenes = [load_middlebury(d, step=1) for d in middlebury_scenes(root)]
+    return scenes[:n] if n else scenes
+
+
+def kitti_set(root: Path, n: int = 0) -> list[Multiview]:
+    from capture.datasets import kitti_frames, load_kitti
+
+    frames = kitti_frames(root)
+    return [load_kitti(f, 0.5) for f in (frames[:n] if n else frames)]
+
+
+# ------------------------------------------------------------------------------- scoring
+
+def _occluded(mv: Multiview) -> np.ndarray | None:
+    if not mv.occlusion:
+        return None
+    return np.logical_or.reduce([np.asarray(m, bool) for m in mv.occlusion.values()])
+
+
+def net_predict(trainer: Trainer, mv: Multiview) -> np.ndarray:
+    """Center–right disparity in reference px (bf16 autocast on CPU, as the daemon)."""
+    t = {v: torch.from_numpy(mv.images[v]).permute(2, 0, 1).float().div(255)[None]
+         for v in ("center", "right")}
+    d = trainer.predict(t)["right"][0][0, 0].numpy()
+    return d / float(mv.scale("right"))
+
+
+def sgbm_predict(mv: Multiview) -> np.ndarray:
+    return sgbm_disparity(mv.images["center"], mv.images["right"], MAX_DISP) / float(mv.scale("right"))
+
+
+def score_set(predict, scenes: list[Multiview]) -> dict:
+    """Per scene and mean: EPE and Bad-2 over all GT pixels and per region."""
+    rows = []
+    for mv in scenes:
+        gt = np.nan_to_num(mv.gt_disparity.astype(np.float32), nan=0.0)
+        masks = region_masks(mv.images["center"], gt, _occluded(mv))
+        by = metrics_by_region(predict(mv), gt, masks)
+        rows.append({"scene": mv.extra.get("scene", "?"),
+                     **{f"{r}_{k}": by[r][k] for r in ("all", *REGIONS) for k in ("epe", "bad2")},
+                     **{f"{r}_n": by[r]["n"] for r in ("all", *REGIONS)}})
+    keys = [k for k in rows[0] if k != "scene"]
+    mean = {}
+    for k in keys:
+        vals = [r[k] for r in rows if np.isfinite(r[k])]
+        mean[k] = float(np.mean(vals)) if vals else float("nan")
+    return {"mean": mean, "scenes": rows}
+
+
+def trainer_from(weights: Path, w_proxy: float, lr: float) -> Trainer:
+    """A fine-tuning trainer (BN frozen, full-resolution loss) from ``weights``."""
+    loss = LossConfig(w_proxy=w_proxy, full_res_from_step=0)
+    t = Trainer(TrainConfig(preset="small", lr=lr, batch=2, freeze_bn=True, loss=loss), device="cpu")
+    load_checkpoint(weights, t)
+    for g in t.optimizer.param_groups:
+        g["lr"] = lr
+    return t
+
+
+def proxied(scenes: list[Multiview]) -> list[ProxiedScene]:
+    """The scenes with their proxy, ground truth removed (adaptation never sees it)."""
+    return [ProxiedScene.from_multiview(replace(mv, gt_disparity=None, occlusion={}),
+                                        str(mv.extra.get("scene")), ProxyConfig(max_disp=MAX_DISP))
+            for mv in scenes]
+
+
+def proxy_quality(scenes: list[Multiview], ps: list[ProxiedScene]) -> dict:
+    rows = [proxy_stats(p.proxy, p.keep, np.nan_to_num(mv.gt_disparity, nan=0.0))
+            for mv, p in zip(scenes, ps, strict=True)]
+    return {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
+
+
+def evaluate(name: str, scenes: list[Multiview], weights: Path, adapt_cfg: AdaptConfig | None,
+             lr: float, w_proxy: float) -> dict:
+    t0 = time.monotonic()
+    res: dict = {"set": name, "n_scenes": len(scenes)}
+    res["sgbm"] = score_set(sgbm_predict, scenes)
+    base = trainer_from(weights, w_proxy, lr)
+    res["default"] = score_set(lambda mv: net_predict(base, mv), scenes)
+    if adapt_cfg is not None:
+        ps = proxied(scenes)
+        res["proxy"] = proxy_quality(scenes, ps)
+        for label, wp in (("adapted", w_proxy), ("adapted_paper_loss", 0.0)):
+            tr = trainer_from(weights, wp, lr)
+            rep = adapt(tr, ps, adapt_cfg)
+            res[label] = score_set(lambda mv, tr=tr: net_predict(tr, mv), scenes)
+            res[label]["adaptation"] = {"steps": rep.steps, "heldback_before": rep.heldback_before,
+                                        "heldback_after": rep.heldback_after,
+                                        "rolled_back": rep.rolled_back, "w_proxy": wp}
+            print(f"[depth] {name} {label}: {rep.line()}", flush=True)
+    res["time_s"] = time.monotonic() - t0
+    m = {k: res[k]["mean"] for k in ("sgbm", "default", "adapted") if k in res}
+    print(f"[depth] {name}: " + " | ".join(
+        f"{k} EPE {v['all_epe']:.3f} Bad-2 {v['all_bad2']:.2f}" for k, v in m.items()), flush=True)
+    return res
+
+
+# ------------------------------------------------------------------------------- tables
+
+def _f(x: float, pct: bool = False) -> str:
+    return "–" if not np.isfinite(x) else (f"{x:.1f} %" if pct else f"{x:.2f}")
+
+
+def table_summary(results: list[dict]) -> str:
+    """Set × method: EPE px and Bad-2 % over all pixels with ground truth."""
+    lines = ["| set | scenes | method | EPE px | Bad-2 | textured EPE | low-texture EPE | "
+             "near edges EPE | occluded EPE |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    labels = {"sgbm": "StereoSGBM", "default": "rigd default weights",
+              "adapted": "rigd after adaptation (+ proxy)",
+              "adapted_paper_loss": "rigd after adaptation (paper loss only)"}
+    for r in results:
+        for k, label in labels.items():
+            if k not in r:
+                continue
+            m = r[k]["mean"]
+            lines.append(f"| {r['set']} | {r['n_scenes']} | {label} | {_f(m['all_epe'])} | "
+                         f"{_f(m['all_bad2'], True)} | {_f(m['textured_epe'])} | "
+                         f"{_f(m['low_texture_epe'])} | {_f(m['edge_epe'])} | "
+                         f"{_f(m['occluded_epe'])} |")
+    return "\n".join(lines)
+
+
+def table_scenes(r: dict) -> str:
+    """Per scene of one set: EPE / Bad-2 of each method."""
+    methods = [k for k in ("sgbm", "default", "adapted") if k in r]
+    head = " | ".join(f"{k} EPE | {k} Bad-2" for k in methods)
+    lines = [f"| scene | {head} |", "| --- |" + " --- |" * (2 * len(methods))]
+    for i, row in enumerate(r["sgbm"]["scenes"]):
+        cells = " | ".join(f"{_f(r[k]['scenes'][i]['all_epe'])} | "
+                           f"{_f(r[k]['scenes'][i]['all_bad2'], True)}" for k in methods)
+        lines.append(f"| {row['scene']} | {cells} |")
+    return "\n".join(lines)
+
+
+def table_proxy(results: list[dict]) -> str:
+    lines = ["| set | proxy density | proxy EPE px | proxy Bad-1 |", "| --- | --- | --- | --- |"]
+    for r in results:
+        if "proxy" in r:
+            p = r["proxy"]
+            lines.append(f"| {r['set']} | {p['density'] * 100:.1f} % | {_f(p.get('epe', np.nan))} "
+                         f"| {_f(p.get('bad1', np.nan), True)} |")
+    return "\n".join(lines)
+
+
+def run(quick: bool = False, weights: Path = DEFAULT_WEIGHTS, lr: float = 1e-4,
+        w_proxy: float = 0.2, threads: int = 1) -> dict:
+    torch.set_num_threads(threads)
+    n_sim = 2 if quick else 8
+    steps = 2 if quick else 200
+    acfg = AdaptConfig(steps=steps, batch=2, crop=(128, 256))
+    results = []
+    sets = [("sim (seed 4242)", lambda: sim_set(SIM_SEED, n_sim, False, (320, 240) if quick else (640, 480)), None),
+            ("hard sim (seed 4243)", lambda: sim_set(HARD_SEED, n_sim, True, (320, 240) if quick else (640, 480)), acfg)]
+    data = shared_data()
+    if data is not None:
+        sets.append(("Middlebury triplets", lambda: middlebury_set(data, 2 if quick else 0), acfg))
+        sets.append(("KITTI 2015 (half size)", lambda: kitti_set(data, 1 if quick else 0), acfg))
+    for name, make, ac in sets:
+        results.append(evaluate(name, make(), Path(weights), ac, lr, w_proxy))
+    return {"results": results, "weights": str(weights), "lr": lr, "w_proxy": w_proxy,
+            "adapt": {"steps": acfg.steps, "batch": acfg.batch, "crop": list(acfg.crop)},
+            "date": time.strftime("%Y-%m-%d %H:%M")}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "depth.json"))
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    res = run(args.quick, Path(args.weights), threads=args.threads)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=1, default=float))
+    print(table_summary(res["results"]))
+    print(table_proxy(res["results"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

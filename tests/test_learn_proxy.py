@@ -1,0 +1,127 @@
+"""The multiscopic proxy: SGBM labels cross-checked between center→left and center→right."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from online.multiscopic import LossConfig, multiscopic_loss
+from online.proxy import ProxyConfig, multiscopic_proxy, proxy_loss, proxy_stats
+
+
+def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """A random texture with structure at several scales (SGBM needs some)."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.float32)
+    for k in (1, 2, 4, 8):
+        noise = rng.random((h // k + 1, w // k + 1, 3)).astype(np.float32)
+        img += cv2.resize(noise, (w, h), interpolation=cv2.INTER_LINEAR)[:h, :w] / 4
+    return np.clip(img * 255, 0, 255).astype(np.uint8)
+
+
+def _rig(d: int, h: int = 96, w: int = 160, s_left: float = 1.0, s_right: float = 1.0):
+    """A fronto-parallel plane at reference disparity ``d``: I_r(u) = I_c(u + d·s_r) etc.,
+    cut from one wide texture so every view has real content."""
+    pad = int(d * max(s_left, s_right)) + 1
+    big = _texture(h, w + 2 * pad)
+    center = big[:, pad:pad + w]
+    right = big[:, pad + int(d * s_right):pad + int(d * s_right) + w]
+    left = big[:, pad - int(d * s_left):pad - int(d * s_left) + w]
+    return {"left": left.copy(), "center": center.copy(), "right": right.copy()}
+
+
+def test_known_disparity_gives_exact_proxy_on_textured_pixels():
+    images = _rig(7)
+    proxy, keep = multiscopic_proxy(images, {"left": 1.0, "right": 1.0}, ProxyConfig(max_disp=32))
+    assert keep.mean() > 0.5
+    np.testing.assert_allclose(proxy[keep], 7.0, atol=0.25)
+    assert (proxy[~keep] == 0).all()
+    stats = proxy_stats(proxy, keep, np.full(keep.shape, 7.0, np.float32))
+    assert stats["epe"] < 0.1 and stats["bad1"] == 0.0
+
+
+def test_baseline_scaling_brings_both_pairs_to_reference_px():
+    # the right camera twice as far: its pair sees 2·d, the proxy stays in reference px
+    images = _rig(6, s_right=2.0)
+    proxy, keep = multiscopic_proxy(images, {"left": 1.0, "right": 2.0}, ProxyConfig(max_disp=32))
+    assert keep.mean() > 0.5
+    np.testing.assert_allclose(proxy[keep], 6.0, atol=0.25)
+
+
+def test_pixels_where_the_pairs_disagree_are_masked():
+    images = _rig(7)
+    # a patch of the left view replaced by another texture: center→left is wrong there while
+    # center→right (and its own LR check) is untouched
+    images["left"][30:70, 40:110] = _texture(40, 70, seed=5)
+    from online.sgbm import sgbm_disparity
+
+    right_only = sgbm_disparity(images["center"], images["right"], 32, fill=False) > 0
+    proxy, keep = multiscopic_proxy(images, {"left": 1.0, "right": 1.0}, ProxyConfig(max_disp=32))
+    # the patch in the center frame: left(u + 7) covers u ∈ [33, 103)
+    patch = np.zeros_like(keep)
+    patch[34:66, 40:100] = True
+    assert right_only[patch].mean() > 0.8  # a pair alone would have kept these pixels
+    assert keep[patch].mean() < 0.2
+    assert keep[~patch].mean() > 0.4
+
+
+def test_textureless_pixels_are_never_kept():
+    # a flat wall: both pairs "agree" on whatever SGBM fills in there
+    big = _texture(96, 200)
+    big[:, 80:140] = 128
+    images = {"left": big[:, 13:173].copy(), "center": big[:, 20:180].copy(),
+              "right": big[:, 27:187].copy()}
+    _, keep = multiscopic_proxy(images, {"left": 1.0, "right": 1.0}, ProxyConfig(max_disp=32))
+    assert not keep[:, 66:114].any()  # the flat band in the center frame, inner part
+    assert keep[:, 36:56].mean() > 0.5  # textured, past SGBM's blind first max_disp columns
+
+
+def test_one_side_view_falls_back_to_the_lr_checked_pair():
+    images = _rig(5)
+    del images["left"]
+    proxy, keep = multiscopic_proxy(images, {"right": 1.0}, ProxyConfig(max_disp=32))
+    assert keep.mean() > 0.5
+    np.testing.assert_allclose(proxy[keep], 5.0, atol=0.25)
+
+
+def test_proxy_loss_counts_kept_pixels_only():
+    disp = torch.full((1, 1, 4, 4), 3.0, requires_grad=True)
+    proxy = torch.full((1, 1, 4, 4), 1.0)
+    keep = torch.zeros(1, 1, 4, 4, dtype=torch.bool)
+    keep[..., :2, :] = True
+    loss = proxy_loss(disp, proxy, keep, eps=0.0)
+    assert loss.item() == pytest.approx(2.0)
+    loss.backward()
+    assert (disp.grad[..., 2:, :] == 0).all() and (disp.grad[..., :2, :] > 0).all()
+    with pytest.raises(ValueError, match="one shape"):
+        proxy_loss(disp, proxy[..., :3], keep)
+
+
+def _batch(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    images = {v: torch.rand(2, 3, 32, 48, generator=g) for v in ("left", "center", "right")}
+    outputs = {v: (torch.rand(2, 1, 32, 48, generator=g) * 4,
+                   torch.randn(2, 1, 32, 48, generator=g)) for v in ("left", "right")}
+    proxy = (torch.rand(2, 1, 32, 48, generator=g) * 4, torch.rand(2, 1, 32, 48, generator=g) > 0.5)
+    return images, outputs, proxy
+
+
+def test_weight_zero_leaves_the_papers_loss_bit_for_bit():
+    images, outputs, proxy = _batch()
+    cfg = LossConfig(w_proxy=0.0)
+    with_proxy = multiscopic_loss(images, outputs, {}, cfg, proxy=proxy)
+    without = multiscopic_loss(images, outputs, {}, cfg)
+    assert "proxy" not in with_proxy
+    for k in without:
+        assert torch.equal(with_proxy[k], without[k]), k
+
+
+def test_proxy_weight_adds_the_term_to_the_total():
+    images, outputs, proxy = _batch()
+    base = multiscopic_loss(images, outputs, {}, LossConfig(w_proxy=0.0))
+    terms = multiscopic_loss(images, outputs, {}, LossConfig(w_proxy=0.5), proxy=proxy)
+    expected = torch.stack([proxy_loss(outputs[v][0], *proxy) for v in ("right", "left")]).mean()
+    torch.testing.assert_close(terms["proxy"], expected)
+    torch.testing.assert_close(terms["total"], base["total"] + 0.5 * expected)
