@@ -5,6 +5,11 @@
 
 Sections (``--only`` picks some; the default is all):
 
+- ``depth``: the depth a user gets (benchmarks/depth_results.py): the default weights, the same
+  after adaptation on each set (with and without the proxy term) and StereoSGBM, per region
+  type, on fresh sim seeds (ideal and hard), the shared Middlebury triplets and KITTI frames;
+- ``training``: the default weights' training run (loss terms, mutual-gate fractions,
+  validation EPE), from benchmarks/train_default.py's log (``--train-jsonl``);
 - ``ablation``: the five loss variants of the paper's ablation (2 images / 3 without cross /
   cross / + mutual / + uncertainty-aware) trained with ``rigd train`` from the SAME seed (same
   init), on the same training scenes, with the same small budget (:class:`Budget`), then scored
@@ -60,7 +65,7 @@ from rig.errors import DataError
 ROOT = Path(__file__).resolve().parent.parent
 TEST_SEED = 9001  # the held-out sim test set; training scenes use other seeds (sim-train.yaml: 1)
 LIVE_SEED = 9301
-SECTIONS = ("ablation", "sim", "middlebury", "live", "curve", "bench")
+SECTIONS = ("depth", "training", "ablation", "sim", "middlebury", "live", "curve", "bench")
 ABLATION = [
     ("2 images", "2-images"),
     ("3 images, no cross", "3-no-cross"),
@@ -190,7 +195,7 @@ def score(predict, scenes: list[Multiview]) -> dict:
 
 def train_variant(mode: str, train_data: Path, out: Path, b: Budget, threads: int) -> Path:
     """``rigd train`` for one loss mode (seed 0: every variant starts from the same init)."""
-    from rig.cli import main as rigd
+    from rig.app.cli import main as rigd
 
     ckpt = out / "last.pt"
     done = out / "DONE.json"
@@ -508,6 +513,84 @@ def section_curve(ctx) -> dict:
     return data
 
 
+def section_depth(ctx) -> dict:
+    """The depth a user gets, beside StereoSGBM, per region, before/after adaptation:
+    benchmarks/depth_results.py on fresh sim seeds (ideal and hard), the shared Middlebury
+    triplets and KITTI frames."""
+    from benchmarks import depth_results as dr
+
+    if ctx.weights is None:
+        print("[depth] skipped: no default weights", flush=True)
+        return {}
+    res = dr.run(quick=ctx.budget is QUICK, weights=ctx.weights, threads=ctx.threads)
+    ctx.write_json("depth", res)
+    ctx.table("depth_summary", dr.table_summary(res["results"]).splitlines())
+    ctx.table("depth_proxy", dr.table_proxy(res["results"]).splitlines())
+    for r in res["results"]:
+        if r["set"].startswith("Middlebury"):
+            ctx.table("depth_middlebury", dr.table_scenes(r).splitlines())
+    return res
+
+
+def section_training(ctx) -> dict:
+    """The default weights' training run (benchmarks/train_default.py): loss terms, the mutual
+    gate's branch fractions and the validation EPE against steps, from its log.jsonl
+    (``--train-jsonl``; docs/results/train_default.json keeps a thinned copy)."""
+    path = ctx.out / "results" / "train_default.json"
+    if ctx.train_jsonl:
+        recs: dict[int, dict] = {}
+        for line in Path(ctx.train_jsonl).read_text().splitlines():
+            r = json.loads(line)
+            recs[r["step"]] = r  # a resumed run logs some steps twice: the later one wins
+        steps = sorted(recs)
+        keep = [s for s in steps if s % 10 == 0 or "val_sim" in recs[s]]
+        ctx.write_json("train_default", {"records": [recs[s] for s in keep]})
+    if not path.is_file():
+        print(f"[training] skipped: no {path}", flush=True)
+        return {}
+    recs = json.loads(path.read_text())["records"]
+
+    def smooth(key: str, n: int = 10) -> tuple[list[float], list[float]]:
+        xs = [r["step"] for r in recs if key in r]
+        ys = [r[key] for r in recs if key in r]
+        out = [float(np.mean(ys[max(0, i - n):i + 1])) for i in range(len(ys))]
+        return xs, out
+
+    plotting.line_chart(ctx.fig("train_default_loss.png"),
+                        {"photometric (SSIM)": smooth("photo"), "proxy (px)": smooth("proxy"),
+                         "mutual (px)": smooth("mutual")},
+                        "Default weights: loss terms (running mean of 10 logged steps)",
+                        "optimizer step", "loss", size=(820, 440))
+    vals = [r for r in recs if "val_sim" in r]
+    if vals:
+        plotting.line_chart(ctx.fig("train_default_val.png"),
+                            {"sim (seed 777) EPE": ([r["step"] for r in vals],
+                                                    [r["val_sim"]["epe"] for r in vals]),
+                             "Middlebury EPE": ([r["step"] for r in vals],
+                                                [r["val_real"]["epe"] for r in vals])},
+                            "Default weights: validation EPE (px; never used for training)",
+                            "optimizer step", "EPE px", size=(820, 440))
+    lines = ["| steps | photometric | proxy px | mutual gate: both confident / one / none | "
+             "val sim EPE | val Middlebury EPE |", "|---|---:|---:|---:|---:|---:|"]
+    bounds = np.linspace(0, recs[-1]["step"], 6).astype(int)
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        seg = [r for r in recs if lo < r["step"] <= hi]
+        if not seg:
+            continue
+        v = [r for r in seg if "val_sim" in r]
+        g = [np.mean([r.get(f"gate_{k}", np.nan) for r in seg]) for k in ("both", "one", "none")]
+        lines.append(f"| {lo + 1}–{hi} | {np.mean([r['photo'] for r in seg]):.4f} | "
+                     f"{np.mean([r.get('proxy', np.nan) for r in seg]):.3f} | "
+                     f"{g[0] * 100:.0f} % / {g[1] * 100:.0f} % / {g[2] * 100:.0f} % | "
+                     f"{v[-1]['val_sim']['epe']:.3f} | {v[-1]['val_real']['epe']:.3f} |"
+                     if v else
+                     f"| {lo + 1}–{hi} | {np.mean([r['photo'] for r in seg]):.4f} | "
+                     f"{np.mean([r.get('proxy', np.nan) for r in seg]):.3f} | "
+                     f"{g[0] * 100:.0f} % / {g[1] * 100:.0f} % / {g[2] * 100:.0f} % | – | – |")
+    ctx.table("training", lines)
+    return {"records": len(recs)}
+
+
 def section_bench(ctx) -> dict:
     """Summary table of the speed benchmarks from their JSON (benchmarks/results/, written by
     each ``python -m benchmarks.bench_*``; this does not rerun them)."""
@@ -569,6 +652,7 @@ class Context:
         self.out = Path(args.out)
         self.threads = args.threads
         self.train_log = args.train_log
+        self.train_jsonl = args.train_jsonl
         self.data_root = Path(args.data_root) if args.data_root else None
         w = Path(args.weights) if args.weights else DEFAULT_WEIGHTS
         self.weights = w if w.is_file() else None
@@ -651,6 +735,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "docs"), help="folder with RESULTS.md")
     ap.add_argument("--train-log", action="append", default=None, metavar="LABEL=PATH",
                     help="rigd train log of a default-weights stage (repeatable, in order)")
+    ap.add_argument("--train-jsonl", default=None, metavar="PATH",
+                    help="log.jsonl of benchmarks.train_default (the training section)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)

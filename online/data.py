@@ -17,6 +17,7 @@ from torch.utils.data import Dataset
 
 from capture.multiview import Multiview
 from capture.recorder import find_scenes, read_scene
+from online.proxy import ProxyConfig, multiscopic_proxy
 from rig.errors import DataError
 
 
@@ -49,6 +50,9 @@ def crop_item(item: dict, top: int, left: int, h: int, w: int) -> dict:
         out["disparity"] = item["disparity"][sl]
     if "occlusion" in item:
         out["occlusion"] = {v: m[sl] for v, m in item["occlusion"].items()}
+    for k in ("proxy", "proxy_keep"):
+        if k in item:
+            out[k] = item[k][sl]
     return out
 
 
@@ -58,10 +62,14 @@ class SceneDataset(Dataset):
     roots: folder(s) searched with ``find_scenes``; scenes: explicit Multiviews instead.
     crop: (H, W) random crop, the same window in all views; None = full images.
     views: the views to load (default: those of the first scene); every scene must have them.
+    proxy: compute each scene's multiscopic SGBM proxy (online/proxy.py) the first time it is
+        loaded and keep it (per DataLoader worker: use persistent workers); items then carry
+        "proxy" (1, H, W) reference px and "proxy_keep" (1, H, W) bool, cropped with the views.
     """
 
     def __init__(self, roots=(), crop: tuple[int, int] | None = None,
-                 views: list[str] | None = None, scenes: list[Multiview] | None = None):
+                 views: list[str] | None = None, scenes: list[Multiview] | None = None,
+                 proxy: ProxyConfig | None = None):
         if isinstance(roots, str | Path):
             roots = [roots]
         self.paths: list[Path] = []
@@ -72,6 +80,8 @@ class SceneDataset(Dataset):
             raise DataError(f"--data {[str(r) for r in roots]}: expected recorded scenes, found "
                             f"none; record some with `rigd capture` or point at a scene folder")
         self.crop = tuple(crop) if crop is not None else None
+        self.proxy = proxy
+        self._proxies: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         first = self._load(0)
         self.views = list(views) if views is not None else first.views
         if len([v for v in self.views if v != "center"]) < 1:
@@ -91,9 +101,20 @@ class SceneDataset(Dataset):
             return str(self.memory[i].extra.get("path", f"scene{i}"))
         return str(self.paths[i - len(self.memory)])
 
+    def _proxy_of(self, i: int, mv: Multiview) -> tuple[torch.Tensor, torch.Tensor]:
+        if i not in self._proxies:
+            views = [v for v in self.views if v in ("left", "center", "right")]
+            proxy, keep = multiscopic_proxy({v: mv.images[v] for v in views},
+                                            {v: float(mv.scale(v)) for v in views if v != "center"},
+                                            self.proxy)
+            self._proxies[i] = (torch.from_numpy(proxy)[None], torch.from_numpy(keep)[None])
+        return self._proxies[i]
+
     def __getitem__(self, i: int) -> dict:
         mv = self._load(i)
         item = multiview_to_item(mv, self.views)
+        if self.proxy is not None:
+            item["proxy"], item["proxy_keep"] = self._proxy_of(i, mv)
         if self.crop is None:
             return item
         ch, cw = self.crop
@@ -119,4 +140,7 @@ def collate(items: list[dict]) -> dict:
     if all("occlusion" in it for it in items):
         out["occlusion"] = {v: torch.stack([it["occlusion"][v] for it in items])
                             for v in items[0]["occlusion"]}
+    for k in ("proxy", "proxy_keep"):
+        if all(k in it for it in items):
+            out[k] = torch.stack([it[k] for it in items])
     return out

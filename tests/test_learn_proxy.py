@@ -125,3 +125,25 @@ def test_proxy_weight_adds_the_term_to_the_total():
     expected = torch.stack([proxy_loss(outputs[v][0], *proxy) for v in ("right", "left")]).mean()
     torch.testing.assert_close(terms["proxy"], expected)
     torch.testing.assert_close(terms["total"], base["total"] + 0.5 * expected)
+
+
+def test_scene_dataset_caches_and_crops_the_proxy_with_the_views():
+    from capture.sim import SimConfig, SimRig
+    from online.data import SceneDataset, collate
+
+    mv = SimRig(SimConfig(width=160, height=96, focal_px=140.0, seed=2, supersample=1)).render()
+    ds = SceneDataset(scenes=[mv], crop=(64, 96), proxy=ProxyConfig(max_disp=16))
+    torch.manual_seed(0)
+    a = ds[0]
+    full, keep = ds._proxies[0]
+    assert a["proxy"].shape == a["proxy_keep"].shape == (1, 64, 96)
+    # the crop's proxy is the full proxy at the crop's window: find it by the center image
+    c = torch.from_numpy(mv.images["center"]).permute(2, 0, 1).float() / 255
+    hits = [(y, x) for y in range(96 - 64 + 1) for x in range(160 - 96 + 1)
+            if torch.equal(c[:, y:y + 64, x:x + 96], a["images"]["center"])]
+    (y, x), = hits
+    assert torch.equal(a["proxy"], full[:, y:y + 64, x:x + 96])
+    assert ds._proxies[0][0] is full  # computed once
+    b = collate([a, ds[0]])
+    assert b["proxy"].shape == (2, 1, 64, 96) and b["proxy_keep"].dtype == torch.bool
+    assert keep.float().mean() > 0.3
