@@ -29,7 +29,7 @@ QUICK_RIG = {"width": 256, "height": 128, "crop": [64, 128], "batch": 1, "focal_
 
 
 def _rig(args):
-    from rig.config import load_rig
+    from rig.app.config import load_rig
 
     if args.rig:
         return load_rig(args.rig)
@@ -37,7 +37,7 @@ def _rig(args):
     if args.quick:
         q = QUICK_RIG
         cfg.rectify.width, cfg.rectify.height = q["width"], q["height"]
-        cfg.finetune.crop, cfg.finetune.batch = q["crop"], q["batch"]
+        cfg.finetune.train.crop, cfg.finetune.train.batch = tuple(q["crop"]), q["batch"]
         cfg.sim.focal_px = q["focal_px"]
     return cfg
 
@@ -46,26 +46,25 @@ def isolated(cfg, n_steps: int) -> dict[str, float]:
     """Trainer alone: step time on buffer samples, and full-frame inference time."""
     import torch
 
+    from capture.factory import make_source
     from capture.ringbuffer import RingBuffer
-    from capture.source import make_source
     from online.finetune import predict_reference, to_tensors
     from online.trainer import Trainer
-    from rig.daemon import trainer_config
 
-    torch.set_num_threads(cfg.finetune.torch_threads)
-    src = make_source(cfg)
+    torch.set_num_threads(cfg.finetune.loop.torch_threads)
+    src = make_source(cfg, paced=False)
     src.open()
     first = src.capture()
     buf = RingBuffer(8, first.views, *first.size, with_gt=True, min_change=0)
     buf.push(first)
     for _ in range(7):
         buf.push(src.capture())
-    trainer = Trainer(trainer_config(cfg))
+    trainer = Trainer(cfg.finetune.train)
     rng = np.random.default_rng(0)
-    crop = tuple(cfg.finetune.crop)
+    crop = tuple(cfg.finetune.train.crop)
 
     def step():
-        trainer.step(to_tensors(buf.sample(cfg.finetune.batch, crop, rng)))
+        trainer.step(to_tensors(buf.sample(cfg.finetune.train.batch, crop, rng)))
 
     st = time_it(step, repeat=n_steps, warmup=2)
     newest = buf.newest()
@@ -76,8 +75,8 @@ def isolated(cfg, n_steps: int) -> dict[str, float]:
 def live(cfg, duration_s: float) -> dict[str, float]:
     """The daemon in-process for ``duration_s``, streaming to an .rrd in a temp folder."""
     from online.stream import RerunStream, StreamConfig
-    from rig.daemon import Daemon, DaemonOptions
-    from rig.sdnotify import Notifier
+    from rig.app.daemon import Daemon, DaemonOptions
+    from rig.app.sdnotify import Notifier
 
     latencies: list[float] = []
     real = RerunStream._log_frame
@@ -90,7 +89,7 @@ def live(cfg, duration_s: float) -> dict[str, float]:
     RerunStream._log_frame = timed
     try:
         with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmp:
-            cfg.finetune.checkpoint_dir = str(Path(tmp) / "ck")
+            cfg.finetune.loop.checkpoint_dir = str(Path(tmp) / "ck")
             opts = DaemonOptions(duration_s=duration_s,
                                  stream=StreamConfig(sink="save", path=str(Path(tmp) / "b.rrd")))
             d = Daemon(cfg, opts, notifier=Notifier(None))
@@ -127,12 +126,12 @@ def main(argv: list[str] | None = None) -> None:
     iso = isolated(cfg, n_steps)
     lv = live(cfg, duration)
     size = f"{cfg.rectify.width}x{cfg.rectify.height}"
-    crop = f"{cfg.finetune.crop[1]}x{cfg.finetune.crop[0]}"
+    crop = f"{cfg.finetune.train.crop[1]}x{cfg.finetune.train.crop[0]}"
     iso_rate = 1.0 / iso["step_s"]
     rows = [
-        ["isolated trainer (baseline)", size, crop, cfg.finetune.batch, iso_rate, 1.0,
+        ["isolated trainer (baseline)", size, crop, cfg.finetune.train.batch, iso_rate, 1.0,
          iso["infer_s"], "", ""],
-        ["live daemon (capture + stream)", size, crop, cfg.finetune.batch, lv["steps_per_s"],
+        ["live daemon (capture + stream)", size, crop, cfg.finetune.train.batch, lv["steps_per_s"],
          lv["steps_per_s"] / iso_rate, "", lv["e2e_median_s"], lv["capture_fps"]],
     ]
     report(
@@ -141,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
          "grab→log median s", "capture fps"],
         rows,
         extra={"quick": a.quick, "duration_s": duration, "isolated": iso, "live": lv,
-               "torch_threads": cfg.finetune.torch_threads},
+               "torch_threads": cfg.finetune.loop.torch_threads},
     )
 
 

@@ -5,7 +5,7 @@ distortion, pose errors; rendered at 960×540 and upscaled ×2) written as one M
 view into a temporary folder. They are replayed through the real drivers — one
 :class:`~capture.opencv_camera.OpenCVCamera` per view (paced at 30 fps on the monotonic clock
 like a free-running camera, looping), a :class:`~capture.multieye.MultiEyeRig` pairing the
-grabs into sets — then the daemon's :class:`~rig.pipeline.Pipeline` rectifies each set with a
+grabs into sets — then the daemon's :class:`~capture.pipeline.Pipeline` rectifies each set with a
 calibration made by the calibration API from those true cameras
 (:func:`calibration.collinear.collinear_rectify`, one remap per view straight to the working
 size) and pushes it into the :class:`~capture.ringbuffer.RingBuffer`.
@@ -40,12 +40,12 @@ from calibration.calibfile import Calibration
 from calibration.collinear import CameraGeometry
 from calibration.pipeline import calibration_from_geometry
 from calibration.rectify import Rectifier
+from capture.camera import CameraConfig
 from capture.multieye import MultiEyeRig
 from capture.opencv_camera import OpenCVCamera, default_capture_factory
+from capture.pipeline import Pipeline
 from capture.ringbuffer import RingBuffer
 from capture.sim import SimConfig, SimRig
-from rig.config import CameraConfig
-from rig.pipeline import Pipeline
 
 RAW = (1920, 1080)
 RENDER = (960, 540)  # rendered size; upscaled ×2 to RAW

@@ -240,8 +240,3 @@ def align_order(board: BoardSpec, reference: BoardDetection, det: BoardDetection
     if score >= 0:
         return det
     return BoardDetection(det.ids, det.corners[::-1].copy())
-
-
-def detect_board(board: BoardSpec, image: np.ndarray) -> BoardDetection | None:
-    """One-shot convenience wrapper around :class:`BoardDetector`."""
-    return BoardDetector(board).detect(image)

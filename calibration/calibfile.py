@@ -43,9 +43,9 @@ import numpy as np
 import yaml
 
 from calibration.collinear import CameraGeometry
-from calibration.views import rig_order
 from rig.atomic import atomic_write
 from rig.errors import DataError
+from rig.views import rig_order
 
 FORMAT = "rigd-calibration"
 VERSION = 1
@@ -338,7 +338,7 @@ def load_calibration(
 
 
 def load_for_rig(cfg) -> Calibration:
-    """Load ``cfg.calibration`` (a :class:`rig.config.RigConfig`) and check it fits that rig:
+    """Load ``cfg.calibration`` (a rig file: :class:`capture.source.RigSpec` with ``calibration``) and check it fits that rig:
     its camera names (multi-eye, sim), stop count (moving-eye) and raw image sizes."""
     if not cfg.calibration:
         raise DataError(f"rig {cfg.name!r} has no calibration file; run `rigd calibrate` and set "
@@ -347,11 +347,9 @@ def load_for_rig(cfg) -> Calibration:
         sizes = {v: (c.width, c.height) for v, c in cfg.cameras.items()}
         return load_calibration(cfg.calibration, views=list(cfg.cameras), image_size=sizes)
     if cfg.kind == "sim":
-        from capture.sim.config import SimConfig
-
-        sim = SimConfig()  # the sim source renders raw frames at the SimConfig default size
+        # the sim source renders raw frames at the rig file's sim.raw_width × sim.raw_height
         return load_calibration(cfg.calibration, views=list(cfg.sim.views),
-                                image_size=(sim.raw_width, sim.raw_height))
+                                image_size=(cfg.sim.raw_width, cfg.sim.raw_height))
     (cam,) = cfg.cameras.values()  # moving-eye: one camera, validated by the rig loader
     cal = load_calibration(cfg.calibration, image_size=(cam.width, cam.height))
     stops = len(cfg.rail.stops_mm) if cfg.rail is not None else len(cal.cameras)

@@ -20,8 +20,8 @@ import numpy as np
 
 from calibration.board import BoardDetection, BoardSpec
 from calibration.intrinsics import Intrinsics
-from calibration.views import rig_order
 from rig.errors import DataError
+from rig.views import rig_order
 
 #: Board views seen by both cameras of a pair needed for its stereo calibration.
 MIN_PAIR_VIEWS = 3

@@ -24,10 +24,10 @@ from calibration.extrinsics import (
     refine_jointly,
 )
 from calibration.intrinsics import MIN_VIEWS, Intrinsics, calibrate_intrinsics
-from calibration.views import rig_order
 from rig.errors import DataError
+from rig.views import rig_order
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("rigd.calibration.pipeline")
 
 RIG_KINDS = ("multi-eye", "moving-eye")
 

@@ -11,13 +11,25 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from calibration.calibfile import Calibration
+from calibration.calibfile import Calibration, load_for_rig
 from capture.multiview import Multiview
-from rig.errors import DataError
+from rig.configfile import POSITIVE, setting
+from rig.errors import ConfigError, DataError
+
+
+@dataclass
+class RectifyConfig:
+    """The rig file's ``rectify:``: the rectified working size (what the network sees), px, and
+    the crop margin against vignetting (fraction of the valid rectangle cut from each side)."""
+
+    width: int = setting(640, POSITIVE)
+    height: int = setting(480, POSITIVE)
+    crop_margin: float = setting(0.0, (lambda v: 0 <= v < 0.5, "a fraction from 0 to 0.5"))
 
 
 class Rectifier:
@@ -102,3 +114,18 @@ class Rectifier:
             occlusion={},
             extra=dict(mv.extra),
         )
+
+
+def rectifier_for(cfg, source) -> Rectifier | None:
+    """The rectify stage for a rig's source: None for an ideal source; a raw one needs the rig's
+    calibration (the network needs rectified views), which must fit the rig (views, stops, raw
+    sizes: :func:`calibration.calibfile.load_for_rig`). ``cfg``: a rig file
+    (:class:`capture.source.RigSpec` with ``calibration``)."""
+    if source.rectified:
+        return None
+    if not cfg.calibration:
+        raise ConfigError(
+            f"rig {cfg.name!r} ({cfg.kind}) gives raw frames and has no calibration: run "
+            "`rigd calibrate` and set `calibration: FILE` in the rig file"
+        )
+    return Rectifier(load_for_rig(cfg))

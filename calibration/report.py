@@ -22,6 +22,7 @@ from calibration.board import BoardDetection
 from calibration.calibfile import Calibration
 from calibration.collinear import _UNDISTORT_CRIT
 from rig.atomic import atomic_write
+from rig.views import reference_view
 
 
 @dataclass
@@ -85,7 +86,7 @@ def misalignment(calib: Calibration, detections: dict[str, dict[str, BoardDetect
 def baseline_ratios(calib: Calibration) -> dict[str, float]:
     """side view → b_k / b_ref with the Multiview convention's reference baseline."""
     sides = [v for v in calib.views if v != calib.reference]
-    ref_side = "right" if "right" in sides else sides[0]
+    ref_side = reference_view(sides)
     b_ref = abs(calib.cameras[ref_side].position_m)
     return {v: abs(calib.cameras[v].position_m) / b_ref for v in sides}
 

@@ -15,7 +15,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rig.configfile import NON_NEGATIVE, POSITIVE, setting
 from rig.errors import DeviceError
+
+
+@dataclass
+class CameraConfig:
+    """One camera (the rig file's ``cameras.<view>``). ``source`` is ``/dev/videoN``, a
+    ``/dev/v4l/by-id/...`` path, an integer index, a video file or an image-sequence pattern
+    (``dir/%06d.png``), all opened through OpenCV. Units: px, frames/s, kelvin."""
+
+    source: str = ""
+    width: int = setting(1920, POSITIVE)
+    height: int = setting(1080, POSITIVE)
+    fps: float = setting(30.0, POSITIVE)
+    fourcc: str = setting("MJPG", (lambda v: len(v) == 4, "a four-character code such as MJPG or YUYV"))
+    buffer_size: int = setting(4, (lambda v: 1 <= v <= 10, "an integer from 1 to 10"))
+    # Manual settings: None leaves the camera's own value. They must match across cameras,
+    # or the photometric loss compares differently exposed images.
+    exposure: float | None = None
+    gain: float | None = setting(None, NON_NEGATIVE)
+    white_balance_k: float | None = setting(
+        None, (lambda v: 1000 <= v <= 15000, "a colour temperature from 1000 to 15000 K"))
+    serial: str | None = None
 
 
 @dataclass

@@ -19,21 +19,17 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from capture.camera import Camera, Frame
+from capture.camera import Camera, CameraConfig, Frame
 from capture.multiview import Multiview
-from capture.rail.base import Rail
-from capture.source import RigSource
+from capture.rail.base import Rail, RailConfig
+from capture.source import RigSource, RigSpec
 from rig.errors import ConfigError, DataError
 
-if TYPE_CHECKING:
-    from rig.config import CameraConfig, RailConfig, RigConfig
-
-log = logging.getLogger(__name__)
+log = logging.getLogger("rigd.capture.movingeye")
 
 
 class SceneMovedError(DataError):
@@ -121,10 +117,10 @@ class MovingEyeRig(RigSource):
         self._open = False
 
     @classmethod
-    def from_config(cls, cfg: RigConfig,
+    def from_config(cls, cfg: RigSpec,
                     make_camera: Callable[[str, CameraConfig], Camera] | None = None,
                     make_rail: Callable[[RailConfig], Rail] | None = None, **kwargs) -> MovingEyeRig:
-        """Build from a RigConfig (its single camera and its rail). ``make_camera(view, cfg)`` and
+        """Build from a RigSpec (its single camera and its rail). ``make_camera(view, cfg)`` and
         ``make_rail(cfg)`` are seams for tests; defaults are OpenCVCamera and :func:`make_rail`."""
         if cfg.rail is None or len(cfg.cameras) != 1:
             raise ConfigError("a moving-eye rig needs exactly one camera and a rail section")
@@ -136,7 +132,7 @@ class MovingEyeRig(RigSource):
                 return OpenCVCamera(c, v)
 
         if make_rail is None:
-            from capture.rail import make_rail
+            from capture.rail.factory import make_rail
         r = cfg.rail
         return cls(make_camera(view, cam_cfg), make_rail(r), r.stops_mm, r.settle_s,
                    buffer_size=cam_cfg.buffer_size, **kwargs)

@@ -17,19 +17,16 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import TimeoutError as FutureTimeout
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from capture.camera import Camera, Frame
-from capture.multiview import Multiview, ordered_views
-from capture.source import RigSource
+from capture.camera import Camera, CameraConfig, Frame
+from capture.multiview import Multiview
+from capture.source import RigSource, RigSpec
 from rig.errors import ConfigError, DeviceError
+from rig.views import rig_order
 
-if TYPE_CHECKING:
-    from rig.config import CameraConfig, RigConfig
-
-log = logging.getLogger(__name__)
+log = logging.getLogger("rigd.capture.multieye")
 
 # Nominal offset of each role along its axis, in units of the baseline (calibration replaces it).
 NOMINAL_POSITION = {"left": -1.0, "center": 0.0, "right": 1.0, "top": -1.0, "bottom": 1.0}
@@ -150,7 +147,7 @@ class MultiEyeRig(RigSource):
                  max_skew_s: float | None = None, timeout_s: float | None = None):
         if "center" not in cameras or len(cameras) < 2:
             raise ConfigError(f"cameras: a multi-eye rig needs center and a side camera, got {sorted(cameras)}")
-        self.cameras = {v: cameras[v] for v in ordered_views(cameras)}
+        self.cameras = {v: cameras[v] for v in rig_order(cameras)}
         self.baseline_m = baseline_m
         slowest = max(c.period_ns for c in cameras.values())
         self.max_skew_ns = int((max_skew_s if max_skew_s is not None else 0.5 * slowest / 1e9) * 1e9)
@@ -160,9 +157,9 @@ class MultiEyeRig(RigSource):
         self._open = False
 
     @classmethod
-    def from_config(cls, cfg: RigConfig, make_camera: Callable[[str, CameraConfig], Camera] | None = None,
+    def from_config(cls, cfg: RigSpec, make_camera: Callable[[str, CameraConfig], Camera] | None = None,
                     **kwargs) -> MultiEyeRig:
-        """Build from a RigConfig. ``make_camera(view, camera_cfg)`` is the seam for tests;
+        """Build from a RigSpec. ``make_camera(view, camera_cfg)`` is the seam for tests;
         the default is an :class:`~capture.opencv_camera.OpenCVCamera` per view."""
         _check_identities(cfg.cameras)
         if make_camera is None:

@@ -18,15 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VIEW_ORDER = ("left", "center", "right", "top", "bottom")
-HORIZONTAL_VIEWS = ("left", "right")
-VERTICAL_VIEWS = ("top", "bottom")
-
-
-def ordered_views(names) -> list[str]:
-    """View names in rig order: left, center, right, top, bottom, then any others sorted."""
-    known = [v for v in VIEW_ORDER if v in names]
-    return known + sorted(n for n in names if n not in VIEW_ORDER)
+from rig.views import reference_view, rig_order, side_views
 
 
 @dataclass
@@ -68,11 +60,11 @@ class Multiview:
 
     @property
     def views(self) -> list[str]:
-        return ordered_views(self.images)
+        return rig_order(self.images)
 
     @property
     def side_views(self) -> list[str]:
-        return [v for v in self.views if v != "center"]
+        return side_views(self.images)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -82,13 +74,8 @@ class Multiview:
 
     @property
     def reference_view(self) -> str:
-        """The side view whose baseline defines disparity units (``right`` when present)."""
-        if "right" in self.images:
-            return "right"
-        sides = self.side_views
-        if not sides:
-            raise ValueError("Multiview has no side view: no baseline")
-        return sides[0]
+        """The side view whose baseline defines disparity units (:func:`rig.views.reference_view`)."""
+        return reference_view(self.images)
 
     @property
     def baseline_ref_m(self) -> float:

@@ -30,11 +30,10 @@ from typing import Any
 
 import cv2
 
-from capture.camera import Camera, CameraStats, Frame
-from rig.config import CameraConfig
+from capture.camera import Camera, CameraConfig, CameraStats, Frame
 from rig.errors import DeviceError
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("rigd.capture.opencv_camera")
 
 CaptureFactory = Callable[[Any, int, list[int]], Any]
 """(source, api, open-time params) → an object with the cv2.VideoCapture methods used here."""

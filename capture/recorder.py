@@ -27,11 +27,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from capture.multiview import Multiview, ordered_views
+from capture.multiview import Multiview
 from rig import __version__
 from rig.atomic import fsync_dir as _fsync_dir
 from rig.atomic import write_durably as _write_bytes
 from rig.errors import DataError
+from rig.views import rig_order
 
 META = "meta.json"
 GT_NAME = "disparity.png"
@@ -230,7 +231,7 @@ def read_scene(path: str | Path) -> Multiview:
         raise DataError(
             f"scene {str(path)!r} has format version {meta.get('format_version')}, this rigd reads ≤ {FORMAT_VERSION}; upgrade rigd"
         )
-    views = ordered_views(meta["views"])
+    views = rig_order(meta["views"])
     images = {v: _read_rgb(path / f"{v}.png") for v in views}
     gt = None
     if meta.get("has_gt") and (path / GT_NAME).is_file():

@@ -26,8 +26,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from capture.multiview import Multiview, ordered_views
+from capture.multiview import Multiview
 from rig.errors import DataError
+from rig.views import rig_order
 
 THUMB = 32  # thumbnail side for the near-duplicate test (px)
 
@@ -138,7 +139,7 @@ class RingBuffer:
         holdout_every: int = 0,
         holdout_capacity: int = 4,
     ):
-        views = ordered_views(list(views))
+        views = rig_order(list(views))
         if capacity < 1:
             raise ValueError(f"capacity must be ≥ 1, got {capacity}")
         if "center" not in views or len(views) < 2:
@@ -178,11 +179,6 @@ class RingBuffer:
     def fill(self) -> float:
         """Fraction of training slots in use (0–1)."""
         return len(self) / self.capacity
-
-    @property
-    def holdout_count(self) -> int:
-        with self._lock:
-            return self._hold.count if self._hold is not None else 0
 
     def describe(self) -> str:
         return (

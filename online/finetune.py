@@ -40,9 +40,11 @@ from pathlib import Path
 import numpy as np
 
 from capture.ringbuffer import Batch, RingBuffer
+from rig.configfile import NON_NEGATIVE, POSITIVE, setting
 from rig.errors import DataError
+from rig.views import reference_view
 
-log = logging.getLogger("rigd.finetune")
+log = logging.getLogger("rigd.online.finetune")
 
 # RIGD_WEIGHTS_DIR overrides where the shipped default weights are looked for (the daemon tests
 # point it at an empty folder, so their runs start from a fresh init whether or not weights ship)
@@ -54,19 +56,26 @@ LAST_GOOD = "last_good.pt"
 
 @dataclass
 class LoopConfig:
-    """Loop policy. Units: px for crops, steps for periods."""
+    """Loop policy (the rig file's ``finetune.loop:``). Periods in steps. The batch size and
+    crop are the trainer's (:class:`online.trainer.TrainConfig`), cut to the buffer's size.
+
+    show_every: stream the newest scene's prediction every this many steps.
+    guard_every, guard_margin: every this many steps (0: never) score the held-back scenes; roll back to
+        the last good weights when the loss rose by more than this fraction.
+    min_scenes: scenes the buffer must hold before the first step.
+    n_eval_scenes: fixed scenes scored at start and end (the sim rig's summary).
+    """
 
     checkpoint_dir: str = "checkpoints"
-    batch: int = 2
-    crop: tuple[int, int] = (256, 512)  # (h, w)
-    checkpoint_every: int = 50
-    show_every: int = 5
-    guard_every: int = 25
-    guard_margin: float = 0.15
-    min_scenes: int = 2
-    max_steps: int | None = None  # steps this run (not counting resumed ones)
-    n_eval_scenes: int = 4  # fixed scenes scored at start and end (sim rig summary)
-    torch_threads: int = 1
+    checkpoint_every: int = setting(100, POSITIVE)
+    show_every: int = setting(5, POSITIVE)
+    guard_every: int = setting(25, NON_NEGATIVE)  # 0 = no guard
+    guard_margin: float = setting(0.15, NON_NEGATIVE)
+    min_scenes: int = setting(2, POSITIVE)
+    # steps this run (not counting resumed ones)
+    max_steps: int | None = setting(None, derived="the command line's --steps")
+    n_eval_scenes: int = setting(4, NON_NEGATIVE)
+    torch_threads: int = setting(1, POSITIVE)
     seed: int = 0
 
 
@@ -117,10 +126,6 @@ def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
         origins=batch.origins + np.array([y, x]),
         grab_ns=batch.grab_ns,
     )
-
-
-def reference_view(views) -> str:
-    return "right" if "right" in views else next(v for v in views if v != "center")
 
 
 def predict_reference(trainer, batch: Batch, device=None) -> tuple[np.ndarray, np.ndarray]:
@@ -247,6 +252,9 @@ class FinetuneLoop:
         self.end_metrics: dict[str, float] | None = None
         self.eval_time_s = 0.0  # how long scoring the fixed evaluation set took at the start
         self.start_step = trainer.step_count
+        tc = trainer.cfg  # the trainer owns batch and crop; the crop is cut to the buffer's size
+        self.batch = tc.batch
+        self.crop = (min(tc.crop[0], buffer.height), min(tc.crop[1], buffer.width))
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> FinetuneLoop:
@@ -314,7 +322,7 @@ class FinetuneLoop:
 
     def _one_step(self) -> None:
         cfg = self.cfg
-        batch = self.buffer.sample(cfg.batch, tuple(cfg.crop), self._rng)
+        batch = self.buffer.sample(self.batch, self.crop, self._rng)
         with self._lock:
             losses = self.trainer.step(to_tensors(batch, self.device))
         st = self.stats
@@ -342,7 +350,7 @@ class FinetuneLoop:
         hold = self.buffer.holdout()
         if hold is None or self._reference is None:
             return
-        t = to_tensors(center_crop(hold, tuple(self.cfg.crop)), self.device)
+        t = to_tensors(center_crop(hold, self.crop), self.device)
         with self._lock:
             cur = float(self.trainer.evaluate_loss(t))
         ref = float(self._reference.evaluate_loss(t))

@@ -31,7 +31,6 @@ Entity tree (all under one recording; timelines ``step`` and ``capture_time``):
 
 from __future__ import annotations
 
-import collections
 import logging
 import os
 import shutil
@@ -42,36 +41,44 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 from urllib.parse import urlparse
 
 import cv2
 import numpy as np
 
-from rig.errors import ConfigError, DeviceError
+from rig.configfile import POSITIVE, setting
+from rig.errors import DEVICE_FAULTS, ConfigError, DeviceError
+from rig.mailbox import Mailbox
+from rig.views import TRIPLET
 
-log = logging.getLogger("rigd.stream")
+log = logging.getLogger("rigd.online.stream")
 
 SINKS = ("none", "save", "connect", "serve")
+#: Faults of the sink (a viewer gone, a full disk) that cost frames, not the run; the SDK raises
+#: RuntimeError when a viewer is gone. Anything else raised while streaming is a bug.
+SINK_FAULTS = (*DEVICE_FAULTS, RuntimeError)
 MIN_DISPARITY_PX = 0.5  # below this, depth f·b/d is beyond any scene of interest: left unknown
 
 
 @dataclass
 class StreamConfig:
-    """Where and how to stream. Units: seconds, px."""
+    """Where and how to stream (the rig file's ``rerun:``). Units: seconds, px."""
 
-    sink: str = "none"
-    path: str = "rigd.rrd"
-    url: str = "rerun+http://127.0.0.1:9876/proxy"
-    bind: str = "127.0.0.1"
-    port: int = 9876
-    web_port: int = 9090
-    queue_size: int = 8
-    probe_interval_s: float = 1.0
-    points_stride: int = 2  # point cloud keeps every n-th pixel per axis
-    max_disp: float = 64.0  # colour-map range of the disparity image (px)
+    sink: Literal["none", "save", "connect", "serve"] = "none"
+    path: str = "rigd.rrd"  # for sink = save
+    url: str = "rerun+http://127.0.0.1:9876/proxy"  # for sink = connect
+    bind: str = "127.0.0.1"  # for sink = serve: loopback unless configured
+    port: int = setting(9876, POSITIVE)
+    web_port: int = setting(9090, POSITIVE)
+    queue_size: int = setting(8, POSITIVE)
+    probe_interval_s: float = setting(1.0, POSITIVE)
+    points_stride: int = setting(2, POSITIVE)  # point cloud keeps every n-th pixel per axis
+    # colour-map range of the disparity image (px)
+    max_disp: float = setting(64.0, derived="the network preset's max disparity")
     app_id: str = "rigd"
     recording_id: str | None = None
-    views: tuple[str, ...] = ("left", "center", "right")
+    views: tuple[str, ...] = setting(TRIPLET, derived="the rig's views")
 
     def __post_init__(self) -> None:
         if self.sink not in SINKS:
@@ -181,7 +188,7 @@ def rerun_executable() -> str | None:
     return shutil.which("rerun")
 
 
-def default_blueprint(views: tuple[str, ...] = ("left", "center", "right")):
+def default_blueprint(views: tuple[str, ...] = TRIPLET):
     """The layout a viewer opens with: inputs and outputs on the left, 3D in the middle,
     time series on the right."""
     import rerun.blueprint as rrb
@@ -220,8 +227,7 @@ class RerunStream:
 
     def __init__(self, cfg: StreamConfig):
         self.cfg = cfg
-        self._queue: collections.deque[StreamFrame] = collections.deque()
-        self._cv = threading.Condition()
+        self._queue = Mailbox(cfg.queue_size)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._rec = None
@@ -231,9 +237,9 @@ class RerunStream:
         self._last_camera: tuple | None = None
         self.submitted = 0
         self.logged = 0
-        self.dropped_queue = 0  # dropped because the thread fell behind (slow viewer)
         self.dropped_offline = 0  # dropped because the viewer was gone
         self.errors = 0
+        self.failed: BaseException | None = None  # set when the thread died of a non-sink error
         self.connects = 0
         self.disconnects = 0
         self.last_log_ns: int | None = None  # monotonic time of the latest frame's log call
@@ -274,14 +280,12 @@ class RerunStream:
         self.submitted += 1
         if not self.enabled:
             return True
-        with self._cv:
-            dropped = len(self._queue) >= self.cfg.queue_size
-            if dropped:
-                self._queue.popleft()
-                self.dropped_queue += 1
-            self._queue.append(frame)
-            self._cv.notify()
-        return not dropped
+        return self._queue.put(frame)
+
+    @property
+    def dropped_queue(self) -> int:
+        """Frames dropped because the thread fell behind (a slow viewer)."""
+        return self._queue.dropped
 
     @property
     def dropped(self) -> int:
@@ -304,12 +308,9 @@ class RerunStream:
         viewer. Safe to call twice."""
         deadline = time.monotonic() + timeout_s
         if self._thread is not None:
-            with self._cv:
-                while self._queue and self._thread.is_alive() and time.monotonic() < deadline:
-                    self._cv.wait(0.05)
+            self._queue.drain(timeout_s, self._thread.is_alive)
             self._stop.set()
-            with self._cv:
-                self._cv.notify_all()
+            self._queue.wake()
             self._thread.join(max(0.1, deadline - time.monotonic()))
             self._thread = None
         if self._rec is not None:
@@ -387,17 +388,20 @@ class RerunStream:
 
     # -- the thread ----------------------------------------------------------------------------
     def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception as e:  # a programming error: keep the traceback, stop the daemon
+            self.failed = e
+            log.exception("rerun: the streaming thread failed")
+
+    def _loop(self) -> None:
         while True:
-            with self._cv:
-                if not self._queue:
-                    if self._stop.is_set():
-                        return
-                    self._cv.wait(0.2)
-                frame = self._queue.popleft() if self._queue else None
-                self._cv.notify_all()
+            if self._stop.is_set() and not len(self._queue):
+                return
+            frame = self._queue.get(0.2)
             try:
                 self._check_link()
-            except Exception as e:
+            except SINK_FAULTS as e:
                 self.errors += 1
                 log.warning("rerun: connection check failed: %s", e)
             if frame is None:
@@ -408,7 +412,7 @@ class RerunStream:
             try:
                 self._log_frame(frame)
                 self.logged += 1
-            except Exception as e:  # a broken frame or a dying sink must not end the thread
+            except SINK_FAULTS as e:  # a dying sink must not end the thread
                 self.errors += 1
                 log.warning("rerun: logging frame at step %d failed: %s", frame.step, e)
 

@@ -1,5 +1,5 @@
 import sys
 
-from rig.cli import main
+from rig.app.cli import main
 
 sys.exit(main())

@@ -18,3 +18,9 @@ class DeviceError(RigdError):
 
 class DataError(RigdError):
     """A scene, image, calibration or checkpoint file that is missing, truncated or does not fit."""
+
+
+#: What a thread treats as a device fault — reconnect with back-off and carry on. Anything else
+#: raised in a thread (a programming error, a ConfigError) is logged with its traceback and stops
+#: the daemon with a non-zero exit. (pyserial's SerialException is an OSError.)
+DEVICE_FAULTS: tuple[type[BaseException], ...] = (DeviceError, OSError)

@@ -14,13 +14,14 @@ import yaml
 REPO = Path(__file__).resolve().parent.parent
 
 
-def tiny_rig(tmp_path: Path, **finetune) -> Path:
-    """A 64×128 sim rig with a 32×64 crop, batch 1 (≈0.15 s a step on one core)."""
+def tiny_rig(tmp_path: Path, **loop) -> Path:
+    """A 64×128 sim rig with a 32×64 crop, batch 1 (≈0.15 s a step on one core); ``loop``
+    replaces keys of ``finetune.loop``."""
     ft = {
-        "preset": "small", "crop": [32, 64], "batch": 1, "lr": 1.0e-4,
-        "checkpoint_dir": str(tmp_path / "ck"), "checkpoint_every": 5, "torch_threads": 1,
+        "train": {"preset": "small", "crop": [32, 64], "batch": 1, "lr": 1.0e-4},
+        "loop": {"checkpoint_dir": str(tmp_path / "ck"), "checkpoint_every": 5,
+                 "torch_threads": 1, **loop},
     }
-    ft.update(finetune)
     rig = {
         "kind": "sim", "name": "tiny-sim",
         # focal 100 px at 128 px width keeps disparities (≤ 8 px at 0.5 m) well inside the net's range
@@ -86,12 +87,12 @@ def status_step(msg: dict[str, str]) -> int:
 
 
 def rigd(args: list[str], env: dict[str, str] | None = None, **kw) -> subprocess.Popen:
-    """Start ``python -m rig.cli ARGS`` in the repo with one torch thread."""
+    """Start ``python -m rig.app.cli ARGS`` in the repo with one torch thread."""
     # RIGD_WEIGHTS_DIR: no shipped default weights, so every run starts from a fresh init at step 0
     e = dict(os.environ, OMP_NUM_THREADS="1", RERUN_ANALYTICS="0", PYTHONPATH=str(REPO),
              RIGD_WEIGHTS_DIR=str(REPO / "tests" / "no-default-weights"))
     e.update(env or {})
     return subprocess.Popen(
-        [sys.executable, "-m", "rig.cli", *args], cwd=str(REPO), env=e,
+        [sys.executable, "-m", "rig.app.cli", *args], cwd=str(REPO), env=e,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw,
     )

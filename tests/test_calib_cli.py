@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from calibration.calibfile import load_calibration
-from calibration.commands import calibrate as cmd
 from calibration.pipeline import calibrate_rig, detect_views
 from calibration.report import report_paths
+from rig.app.commands import calibrate as cmd
 from rig.errors import ConfigError, DataError, RigdError
 from tests.calib_sim_helpers import collinear_board_views
 from tests.conftest import shared_data_dir
@@ -93,7 +93,7 @@ def test_collect_from_the_sim_rig_then_calibrate(tmp_path, capsys):
     # the rig with its calibration now records rectified scenes
     rig_file.write_text(rig_file.read_text() + f"calibration: {out}\n")
     from capture.recorder import find_scenes, read_scene
-    from rig.cli import main
+    from rig.app.cli import main
 
     scenes = tmp_path / "scenes"
     assert main(["capture", "--rig", str(rig_file), "--out", str(scenes), "--scenes", "1", "--quiet"]) == 0
@@ -175,12 +175,13 @@ def test_collect_sim_source_has_the_rig_sources_raw_cameras():
     """A calibration collected from the board-showing sim must fit the frames the sim rig's own
     raw source delivers later: the same TRUE cameras."""
     from calibration.board import parse_board
-    from calibration.commands.collect import SimBoardSource
-    from capture.source import SimSource
-    from rig.config import parse_rig
+    from calibration.collect import SimBoardSource
+    from capture.factory import sim_config
+    from capture.sim_source import SimSource
+    from rig.app.config import parse_rig
 
     cfg = parse_rig({"kind": "sim", "sim": {"output": "raw", "seed": 4, "raw_width": 480, "raw_height": 270}})
-    rig_src, board_src = SimSource(cfg), SimBoardSource(cfg, parse_board("checkerboard:9x6:30"))
+    rig_src, board_src = SimSource(sim_config(cfg)), SimBoardSource(cfg, parse_board("checkerboard:9x6:30"))
     rig_src.open()
     board_src.open()
     for v, cam in rig_src.rig.raw_cameras.items():
@@ -190,7 +191,7 @@ def test_collect_sim_source_has_the_rig_sources_raw_cameras():
 
 
 def test_coverage_hint_names_the_empty_ninths():
-    from calibration.commands.collect import Coverage
+    from calibration.collect import Coverage
 
     cov = Coverage()
     cov.add(np.array([[10.0, 10.0], [50.0, 40.0]]), (300, 150))  # top-left ninth only

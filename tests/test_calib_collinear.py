@@ -189,7 +189,7 @@ def test_views_that_share_no_area_are_refused():
 
 def test_rig_order_places_numbered_stops_by_position():
     from calibration.extrinsics import choose_reference
-    from calibration.views import rig_order
+    from rig.views import rig_order
 
     names = ["right2", "center", "left", "right", "left2", "bottom", "top", "cam0"]
     assert rig_order(names) == ["left2", "left", "center", "right", "right2", "top", "bottom",

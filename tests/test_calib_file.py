@@ -116,7 +116,7 @@ def test_missing_and_malformed_files(tmp_path):
 
 def test_load_for_rig_checks_cameras_and_sizes(tmp_path):
     from calibration.calibfile import load_for_rig
-    from rig.config import parse_rig
+    from rig.app.config import parse_rig
 
     path = save_calibration(_calibration(), tmp_path / "calib.yaml")
     cams = {v: {"source": f"/dev/video{i}", "width": 640, "height": 360}
@@ -129,3 +129,20 @@ def test_load_for_rig_checks_cameras_and_sizes(tmp_path):
     two = {v: c for v, c in cams.items() if v != "left"}
     with pytest.raises(DataError, match="made for 3 cameras"):
         load_for_rig(parse_rig({"kind": "multi-eye", "cameras": two, "calibration": str(path)}))
+
+
+def test_load_for_rig_checks_a_sim_rig_against_its_own_raw_size(tmp_path):
+    """A sim rig's raw frames are rendered at its sim.raw_width × raw_height, so a calibration
+    made at that size fits it (it used to be checked against SimConfig's default 960×540)."""
+    from calibration.calibfile import load_for_rig
+    from rig.app.config import parse_rig
+
+    path = save_calibration(_calibration(), tmp_path / "calib.yaml")  # calibrated at 640×360
+    w, h = SIZE
+    sim = {"output": "raw", "raw_width": w, "raw_height": h}
+    cfg = parse_rig({"kind": "sim", "sim": sim, "calibration": str(path)})
+    assert load_for_rig(cfg).cameras["center"].image_size == (w, h)
+    other = parse_rig({"kind": "sim", "sim": {**sim, "raw_width": 2 * w, "raw_height": 2 * h},
+                       "calibration": str(path)})
+    with pytest.raises(DataError, match=rf"calibrated at {w}×{h}, it now delivers {2 * w}×{2 * h}"):
+        load_for_rig(other)

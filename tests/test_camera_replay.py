@@ -7,8 +7,8 @@ import time
 
 import pytest
 
+from capture.camera import CameraConfig
 from capture.opencv_camera import OpenCVCamera, classify_source
-from rig.config import CameraConfig
 from rig.errors import DeviceError
 from tests.mocks.frames import decode_index, write_image_sequence, write_video
 

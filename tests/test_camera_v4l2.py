@@ -10,8 +10,8 @@ import time
 import cv2
 import pytest
 
+from capture.camera import CameraConfig
 from capture.opencv_camera import OpenCVCamera, advice_for, fourcc_code
-from rig.config import CameraConfig
 from rig.errors import DeviceError
 from tests.mocks.fake_capture import FakeV4L2Capture, fake_factory
 

@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from rig import __version__, cli
+from rig import __version__
+from rig.app import cli
 
 
 def test_version_and_help(capsys):
@@ -28,7 +29,7 @@ def test_every_registered_module_defines_its_command():
 
 
 def test_one_command_does_not_import_the_learner():
-    code = "import sys; from rig import cli; cli.build_parser('devices'); print('torch' in sys.modules)"
+    code = "import sys; from rig.app import cli; cli.build_parser('devices'); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
 
@@ -44,3 +45,18 @@ def test_log_level_after_the_command(tmp_path, capsys):
     assert args.log_level == "debug"
     args = parser.parse_args(["--log-level", "warning", "capture", "--out", str(tmp_path), "--scenes", "1"])
     assert args.log_level == "warning"
+
+
+def test_logging_follows_stderr_so_a_late_thread_never_hits_a_closed_file(monkeypatch):
+    """A record logged after stderr was swapped and its old stream closed (pytest's capture
+    between tests) goes to the current stderr; no '--- Logging error ---'."""
+    import io
+    import logging
+
+    old, new = io.StringIO(), io.StringIO()
+    monkeypatch.setattr(sys, "stderr", old)
+    cli.setup_logging("info")
+    old.close()
+    monkeypatch.setattr(sys, "stderr", new)
+    logging.getLogger("rigd.test").warning("after the swap")
+    assert "after the swap" in new.getvalue() and "Logging error" not in new.getvalue()

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.config import RigConfig, load_rig, parse_rig
+from rig.app.config import RigConfig, load_rig, parse_rig
 from rig.errors import ConfigError
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "rig" / "examples"
@@ -107,6 +107,69 @@ def test_file_errors(tmp_path):
 def test_sim_section():
     cfg = parse_rig({"sim": {"n_surfaces": 3, "output": "raw", "raw_width": 320, "raw_height": 240}})
     assert cfg.sim.n_surfaces == 3 and cfg.sim.output == "raw"
-    assert "sim.min_depth_m: expected less than sim.max_depth_m" in _err({"sim": {"min_depth_m": 9.0}})
-    assert "sim.supersample: expected an integer from 1 to 4" in _err({"sim": {"supersample": 8}})
+    assert "sim.min_depth_m: expected less than max_depth_m" in _err({"sim": {"min_depth_m": 9.0}})
+    assert "sim.supersample: expected an integer in [1, 4]" in _err({"sim": {"supersample": 8}})
     assert "sim.views" in _err({"sim": {"views": ["left", "right"]}})
+
+
+def test_sections_are_the_components_own_configs():
+    """One dataclass per concept: the rig file's sections are the components' configs."""
+    from calibration.rectify import RectifyConfig
+    from capture.sim.config import SimConfig
+    from online.finetune import LoopConfig
+    from online.multiscopic import LossConfig
+    from online.stream import StreamConfig
+    from online.trainer import TrainConfig
+
+    cfg = parse_rig({})
+    assert type(cfg.sim) is SimConfig and type(cfg.rerun) is StreamConfig
+    assert type(cfg.rectify) is RectifyConfig and type(cfg.finetune.loop) is LoopConfig
+    assert type(cfg.finetune.train) is TrainConfig and type(cfg.finetune.loss) is LossConfig
+    # one default per value: the owner's (fine-tuning's own: BatchNorm frozen)
+    assert cfg.finetune.loop == LoopConfig() and cfg.finetune.loss == LossConfig()
+    assert cfg.finetune.train.batch == TrainConfig().batch and cfg.finetune.train.freeze_bn
+
+
+def test_finetune_composes_train_loss_loop():
+    cfg = parse_rig({"finetune": {"train": {"batch": 3, "crop": [64, 96]},
+                                  "loss": {"mode": "cross", "t_sigma": 2.0, "pyramid": [4]},
+                                  "loop": {"checkpoint_every": 7}}})
+    f = cfg.finetune
+    assert f.train.batch == 3 and f.train.crop == (64, 96) and f.train.freeze_bn
+    assert f.train.loss is f.loss and f.loss.mode == "cross" and f.loss.pyramid == (4,)
+    assert f.loss.t_sigma == 2.0 and f.loop.checkpoint_every == 7
+    # the owners' own checks, under the key path
+    assert _err({"finetune": {"train": {"lr": -1.0}}}).startswith("finetune.train:")
+    assert _err({"finetune": {"loss": {"mode": "ful"}}}).startswith("finetune.loss:")
+    assert "finetune.loop.checkpoint_every: expected a positive number" in _err(
+        {"finetune": {"loop": {"checkpoint_every": 0}}})
+    # one place for each value: the loss is finetune.loss, the working size is rectify's
+    assert "finetune.train.loss: unknown key here: set finetune.loss" == _err(
+        {"finetune": {"train": {"loss": {"mode": "cross"}}}})
+    assert _err({"sim": {"width": 320}}).startswith("sim.width: unknown key here: set rectify.width")
+    assert "max_steps: unknown key here: the command line's --steps" in _err(
+        {"finetune": {"loop": {"max_steps": 3}}})
+
+
+def test_loader_follows_the_owners_type_hints():
+    """A field an owner adds is a file key at once (the rig file copies no fields)."""
+    from dataclasses import dataclass
+
+    from rig.configfile import POSITIVE, build, setting
+
+    @dataclass
+    class Part:
+        weight: float = setting(1.0, POSITIVE)
+        mode: str = "a"
+
+    assert build(Part, {"weight": 2, "mode": "b"}, "part") == Part(2.0, "b")
+    with pytest.raises(ConfigError, match=r"^part.weight: expected a positive number, got 0$"):
+        build(Part, {"weight": 0}, "part")
+
+
+def test_sim_renders_at_the_working_size():
+    from capture.factory import sim_config
+
+    cfg = parse_rig({"rectify": {"width": 320, "height": 240}, "sim": {"raw_width": 480}})
+    sim = sim_config(cfg)
+    assert (sim.width, sim.height, sim.raw_width) == (320, 240, 480)

@@ -9,11 +9,11 @@ import pytest
 
 from capture.recorder import SceneWriter
 from capture.sim import SimConfig, SimRig
-from rig.commands import finetune as cmd
-from rig.config import load_rig
-from rig.daemon import Daemon, DaemonOptions
+from rig.app.commands import finetune as cmd
+from rig.app.config import load_rig
+from rig.app.daemon import Daemon, DaemonOptions
+from rig.app.sdnotify import Notifier
 from rig.errors import ConfigError, DataError
-from rig.sdnotify import Notifier
 from tests.daemon_util import tiny_rig
 
 

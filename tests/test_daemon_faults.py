@@ -13,16 +13,19 @@ import time
 
 import pytest
 
+from capture.factory import sim_config
+from capture.pipeline import Mailbox, Pipeline
 from capture.recorder import find_scenes, read_scene
-from capture.source import RigSource, SimSource
+from capture.sim_source import SimSource
+from capture.source import RigSource
 from online.stream import StreamConfig, port_open, rerun_executable
-from rig.config import load_rig
-from rig.daemon import Daemon, DaemonOptions
-from rig.errors import DataError, DeviceError
-from rig.pipeline import Mailbox, Pipeline
-from rig.sdnotify import Notifier
+from rig.app.config import load_rig
+from rig.app.daemon import Daemon, DaemonOptions
+from rig.app.sdnotify import Notifier
+from rig.errors import ConfigError, DataError, DeviceError
 from tests.conftest import make_multiview
 from tests.daemon_util import tiny_rig
+from tests.waiting import wait_until
 
 
 class FlakyCamera(RigSource):
@@ -74,32 +77,41 @@ def test_camera_dropout_and_vanished_viewer_do_not_stop_training(tmp_path):
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               env=dict(os.environ, RERUN_ANALYTICS="0"), start_new_session=True)
     try:
-        for _ in range(200):
-            if port_open("127.0.0.1", port):
-                break
-            time.sleep(0.05)
-        camera = FlakyCamera(SimSource(cfg), fail=range(6, 8), stall_at=12, stall_s=1.0)
+        assert wait_until(lambda: port_open("127.0.0.1", port)), "the viewer never listened"
+        camera = FlakyCamera(SimSource(sim_config(cfg)), fail=range(6, 8), stall_at=12, stall_s=1.0)
+        cfg.finetune.loop.show_every = 2
         opts = DaemonOptions(
-            steps=30, show_every=2, record_dir=str(tmp_path / "scenes"),
+            record_dir=str(tmp_path / "scenes"),
             stream=StreamConfig(sink="connect", url=f"rerun+http://127.0.0.1:{port}/proxy",
                                 probe_interval_s=0.2),
         )
         d = Daemon(cfg, opts, source=camera, notifier=Notifier(None))
         stop = threading.Event()
+        ended = threading.Event()
 
-        def kill_viewer_mid_run():
-            while not stop.is_set():
-                if d.loop is not None and d.stream is not None and d.stream.connects and \
-                        d.loop.stats.steps_run >= 8:
+        def steps() -> int:
+            return d.loop.stats.steps_run if d.loop is not None else 0
+
+        def conduct():
+            """Kill the viewer once it has frames; stop the run once capture has come back
+            from the failures and the stall, and frames were dropped while the viewer was
+            gone — counters, not a step budget that a busy machine may spend first."""
+            try:
+                if wait_until(lambda: ended.is_set() or (
+                        d.stream is not None and d.stream.connects and steps() >= 8)):
                     os.killpg(viewer.pid, signal.SIGKILL)
-                    return
-                time.sleep(0.05)
+                wait_until(lambda: ended.is_set() or (
+                    camera.calls > 20 and steps() >= 12 and d.stream.dropped_offline > 0))
+            finally:
+                stop.set()
 
-        killer = threading.Thread(target=kill_viewer_mid_run)
-        killer.start()
-        rc = d.run(stop)
-        stop.set()
-        killer.join()
+        conductor = threading.Thread(target=conduct)
+        conductor.start()
+        try:
+            rc = d.run(stop)
+        finally:
+            ended.set()
+            conductor.join()
     finally:
         try:
             os.killpg(viewer.pid, signal.SIGKILL)
@@ -107,10 +119,10 @@ def test_camera_dropout_and_vanished_viewer_do_not_stop_training(tmp_path):
             pass
         viewer.wait()
     r = d.result
-    assert rc == 0
-    assert r["steps_run"] == 30
+    assert rc == 0 and d.stop_reason == "signal"  # the conductor's stop, not a failure
+    assert r["steps_run"] >= 12
     assert r["capture_errors"] == 2 and r["source_reopens"] == 2 and camera.opens == 3
-    assert camera.calls > 15  # capture went on after the failures and the stall
+    assert camera.calls > 20  # capture went on after the failures and the stall
     assert r["stream_connects"] == 1 and r["stream_disconnects"] == 1
     assert r["stream_logged"] > 0 and r["stream_dropped_offline"] > 0
     # the scenes recorded alongside are all complete, and all of them were flushed at the stop
@@ -261,11 +273,15 @@ def test_watchdog_pings_stop_while_a_step_hangs(tmp_path, monkeypatch):
 
     real_step = Trainer.step
     calls = {"n": 0}
+    hung, release = threading.Event(), threading.Event()
+    span: dict[str, float] = {}
 
     def step(self, batch):
         calls["n"] += 1
-        if calls["n"] == 3:
-            time.sleep(2.0)  # a hang, 5× the watchdog timeout below
+        if calls["n"] == 3:  # a hang, held until the test has seen the pings stop
+            span["start"] = time.monotonic()
+            hung.set()
+            release.wait(120)
         return real_step(self, batch)
 
     monkeypatch.setattr(Trainer, "step", step)
@@ -284,18 +300,106 @@ def test_watchdog_pings_stop_while_a_step_hangs(tmp_path, monkeypatch):
             except TimeoutError:
                 pass
 
+    def hold():
+        if hung.wait(120):
+            # 3 s of hang = 7.5 watchdog timeouts; the pings must stop within the first second
+            # (a ping decided just before the hang may still be on its way)
+            time.sleep(3.0)
+            span["end"] = time.monotonic()
+        release.set()
+
     rx = threading.Thread(target=receive)
     rx.start()
+    holder = threading.Thread(target=hold)
+    holder.start()
     try:
         cfg = load_rig(tiny_rig(tmp_path))
         n = Notifier(path, watchdog_usec=400_000)  # ping every 0.2 s, alive = within 0.36 s
-        d = Daemon(cfg, DaemonOptions(steps=5), notifier=n)
+        d = Daemon(cfg, DaemonOptions(steps=8), notifier=n)
         assert d.run(threading.Event()) == 0
     finally:
+        release.set()
+        holder.join()
         stop.set()
         rx.join()
         srv.close()
-    gaps = [b - a for a, b in zip(pings, pings[1:], strict=False)]
-    assert len(pings) >= 3
-    assert max(gaps) >= 1.5  # silent during the hang
-    assert sorted(gaps)[len(gaps) // 2] < 0.5  # otherwise every ~0.2 s
+    assert calls["n"] >= 5 and "end" in span
+    before = [t for t in pings if t < span["start"]]
+    during = [t for t in pings if span["start"] + 1.0 <= t < span["end"]]
+    after = [t for t in pings if t >= span["end"]]
+    assert before and after  # pinged while the thread moved, and again once it moved on
+    assert during == []  # silent while the step hung
+
+
+class BrokenDriver(RigSource):
+    """A driver with a bug (or a config error it raises) on its ``n``-th capture."""
+
+    kind = "sim"
+
+    def __init__(self, error: Exception, n: int = 3):
+        self.error, self.n = error, n
+        self.calls = self.opens = 0
+
+    def open(self):
+        self.opens += 1
+
+    def close(self):
+        pass
+
+    def capture(self):
+        self.calls += 1
+        if self.calls >= self.n:
+            raise self.error
+        return make_multiview(24, 32, seed=self.calls, seq=self.calls)
+
+    @property
+    def rectified(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("error", [AttributeError("'NoneType' object has no attribute 'read'"),
+                                   ConfigError("rail.stops_mm[2]: outside the soft limits")])
+def test_a_programming_or_config_error_in_capture_stops_the_pipeline_with_its_traceback(error, caplog):
+    src = BrokenDriver(error)
+    p = Pipeline(src, require_rectified=False)
+    p.start()
+    try:
+        assert wait_until(lambda: p.failed is not None), "the error was swallowed"
+    finally:
+        p.stop()
+    assert p.failed is error and p.reopens == 0 and src.opens == 1  # not a device fault
+    rec = [r for r in caplog.records if "stage capture failed" in r.getMessage()]
+    assert rec and rec[0].exc_info is not None and rec[0].exc_info[1] is error
+
+
+def test_a_device_fault_reopens_and_goes_on():
+    class Unplugged(BrokenDriver):
+        def capture(self):
+            self.calls += 1
+            if self.calls == self.n:
+                raise DeviceError("camera /dev/video0: read failed")
+            return make_multiview(24, 32, seed=self.calls, seq=self.calls)
+
+    src = Unplugged(DeviceError("unused"))
+    p = Pipeline(src, require_rectified=False, max_scenes=6)
+    p.start()
+    assert wait_until(p.finished.is_set)
+    p.stop()
+    assert p.failed is None and p.reopens == 1 and src.opens == 2
+    assert p.stats()["capture_out"] == 6 and p.stats()["capture_errors"] == 1
+
+
+def test_daemon_exits_non_zero_when_a_driver_has_a_bug(tmp_path):
+    cfg = load_rig(tiny_rig(tmp_path))
+
+    class Scenes(BrokenDriver):  # the tiny rig's size, so the buffer takes them
+        def capture(self):
+            self.calls += 1
+            if self.calls >= self.n:
+                raise self.error
+            return make_multiview(64, 128, seed=self.calls, seq=self.calls)
+
+    src = Scenes(TypeError("unsupported operand"), n=8)
+    d = Daemon(cfg, DaemonOptions(), source=src, notifier=Notifier(None))
+    assert d.run(threading.Event()) == 1
+    assert d.stop_reason == "capture failed" and isinstance(d.pipeline.failed, TypeError)

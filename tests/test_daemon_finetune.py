@@ -34,11 +34,11 @@ def buffer() -> RingBuffer:
 def _trainer() -> Trainer:
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    return Trainer(TrainConfig(preset="small", batch=1, crop=CROP))
+    return Trainer(TrainConfig(preset="small", batch=1, crop=CROP))  # the loop's batch and crop
 
 
 def _loop(tmp_path, buffer, trainer, **kw) -> FinetuneLoop:
-    cfg = LoopConfig(checkpoint_dir=str(tmp_path / "ck"), batch=1, crop=CROP,
+    cfg = LoopConfig(checkpoint_dir=str(tmp_path / "ck"),
                      checkpoint_every=kw.pop("checkpoint_every", 100), show_every=100,
                      guard_every=kw.pop("guard_every", 0), n_eval_scenes=2, **kw)
     return FinetuneLoop(cfg, buffer, trainer, make_reference=_trainer)

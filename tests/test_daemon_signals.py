@@ -97,7 +97,7 @@ def test_second_signal_exits_at_once(tmp_path):
 
 @pytest.mark.parametrize("bad", ["--steps=0", "--duration=-1"])
 def test_bad_bounds_are_one_line_errors(tmp_path, bad, capsys):
-    from rig.cli import main
+    from rig.app.cli import main
 
     assert main(["finetune", "--live", "--rig", str(tiny_rig(tmp_path)), bad]) == 2
     err = capsys.readouterr().err

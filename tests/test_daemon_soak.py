@@ -8,9 +8,9 @@ import threading
 import time
 
 from online.stream import StreamConfig
-from rig.config import load_rig
-from rig.daemon import Daemon, DaemonOptions
-from rig.sdnotify import Notifier
+from rig.app.config import load_rig
+from rig.app.daemon import Daemon, DaemonOptions
+from rig.app.sdnotify import Notifier
 from tests.daemon_util import tiny_rig
 
 SOAK_S = float(os.environ.get("RIGD_SOAK_S", "20"))
@@ -27,8 +27,9 @@ def _rss_mb() -> float:
 def test_soak_flat_memory_and_no_thread_leak(tmp_path):
     cfg = load_rig(tiny_rig(tmp_path, checkpoint_every=20))
     cfg.buffer_capacity = 16
+    cfg.finetune.loop.show_every, cfg.finetune.loop.guard_every = 3, 10
     opts = DaemonOptions(
-        duration_s=SOAK_S, show_every=3, guard_every=10,
+        duration_s=SOAK_S,
         stream=StreamConfig(sink="save", path=str(tmp_path / "soak.rrd")),
     )
     threads_before = {t.ident for t in threading.enumerate()}

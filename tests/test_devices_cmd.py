@@ -10,10 +10,10 @@ import os
 
 import pytest
 
-from capture.commands import devices as devices_cmd
-from capture.commands import rail as rail_cmd
 from capture.discovery import list_cameras, list_tics, query_formats
-from rig.cli import main
+from rig.app.cli import main
+from rig.app.commands import devices as devices_cmd
+from rig.app.commands import rail as rail_cmd
 from rig.errors import ConfigError
 from tests.mocks.fake_usb import FakeTic, FakeUsbBackend
 from tests.mocks.grbl_sim import GrblSim

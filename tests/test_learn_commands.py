@@ -13,7 +13,7 @@ from capture.recorder import SceneWriter
 from online import checkpoint as ckpt_mod
 from online.metrics import disparity_metrics
 from online.sgbm import fill_invalid, sgbm_disparity
-from rig.cli import main
+from rig.app.cli import main
 
 torch.set_num_threads(1)
 sim = pytest.importorskip("capture.sim")
@@ -137,7 +137,7 @@ def test_train_under_torchrun_uses_ddp_and_writes_one_checkpoint(scenes, tmp_pat
     env.pop("WORLD_SIZE", None)
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-           "--master_port", "29517", "-m", "rig.cli", "train", "--data", str(scenes),
+           "--master_port", "29517", "-m", "rig.app.cli", "train", "--data", str(scenes),
            "--out", str(out), *TRAIN]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240,
                          cwd=os.path.dirname(os.path.dirname(__file__)))

@@ -6,12 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from capture.camera import CameraConfig
+from capture.factory import make_source
 from capture.movingeye import MovingEyeRig, SceneMovedError, scene_change, stop_view_names
 from capture.opencv_camera import OpenCVCamera
-from capture.rail.base import RailError
+from capture.rail.base import RailConfig, RailError
 from capture.rail.grbl import GrblRail
-from capture.source import make_source
-from rig.config import CameraConfig, RailConfig, RigConfig
+from rig.app.config import RigConfig
 from rig.errors import ConfigError, DataError, DeviceError
 from tests.mocks.fake_capture import RailViewCapture
 from tests.mocks.frames import textured_scene

@@ -9,10 +9,11 @@ import time
 
 import pytest
 
+from capture.camera import CameraConfig
+from capture.factory import make_source
 from capture.multieye import MultiEyeRig, estimate_period_ns, plan_set
 from capture.opencv_camera import OpenCVCamera
-from capture.source import make_source
-from rig.config import CameraConfig, RigConfig
+from rig.app.config import RigConfig
 from rig.errors import ConfigError, DeviceError
 from tests.mocks.frames import write_image_sequence
 

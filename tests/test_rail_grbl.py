@@ -1,19 +1,19 @@
-"""GRBL rail backend against the pty simulator, through real pyserial."""
+"""GRBL rail backend against the simulator through real pyserial: an in-process ``grblsim://``
+port for the protocol, and one real pseudo-terminal for the real-port path."""
 
 from __future__ import annotations
 
 import errno
 import threading
-import time
 
 import pytest
 import serial
 
-from capture.rail.base import RailError
+from capture.rail.base import RailConfig, RailError
 from capture.rail.grbl import GrblRail, describe_alarm, describe_error, parse_status
-from rig.config import RailConfig
 from rig.errors import ConfigError
 from tests.mocks.grbl_sim import GrblSim
+from tests.waiting import wait_until
 
 
 def cfg_for(port: str, **kw) -> RailConfig:
@@ -60,16 +60,10 @@ def test_silent_board_gets_soft_reset_then_moves_and_waits_for_idle(sim):
         assert sim.x == 0.0
 
 
-# The simulator notices the client's open of the pty only by polling; about one run in ten
-# under load it misses the moment and its banner is lost (the rail then correctly falls back to a
-# soft reset, so resets == 1). A simulator-timing flake, not a rail fault: rerun it, keep the
-# assertion.
-@pytest.mark.flaky(reruns=2)
 def test_banner_on_open_needs_no_reset_and_garbage_before_it_is_ignored():
     with GrblSim(banner_on_open=True, boot_noise=b"\x00\xf0\x8c junk\r\nok\r\n") as sim:
-        # The production wait (2.5 s): on a loaded CI machine the simulator's open detection
-        # plus its 0.1 s boot delay has been seen to exceed a 1 s wait, and a reset followed.
-        rail = GrblRail(cfg_for(sim.port), banner_timeout_s=2.5, reply_timeout_s=0.3, poll_s=0.01)
+        # the in-process port boots the board the moment it is opened: no timing to race
+        rail = GrblRail(cfg_for(sim.port), banner_timeout_s=30.0, reply_timeout_s=0.3, poll_s=0.01)
         with rail:
             assert sim.resets == 0 and rail.banner.startswith("Grbl 1.1")
             # the stray 'ok' before the banner was not taken as the answer to a command
@@ -172,15 +166,30 @@ def test_disconnect_mid_move_fails_the_move(sim):
         rail.stop()  # a dead link: no exception
 
 
+def _assert_busy_while_held(port: str) -> None:
+    holder = serial.serial_for_url(port, exclusive=True)
+    try:
+        with pytest.raises(RailError, match="busy"):
+            GrblRail(cfg_for(port)).open()
+    finally:
+        holder.close()
+
+
+def test_real_pty_port_opens_moves_and_is_locked_exclusively():
+    """The real-port path (termios, the kernel's exclusive lock) on a pseudo-terminal."""
+    with GrblSim(pty=True) as sim:
+        assert sim.port.startswith("/dev/")
+        with rail_for(sim) as rail:  # no banner on open: found by a soft reset
+            assert rail.move_to(10.0) == pytest.approx(10.0) and sim.x == pytest.approx(10.0)
+        _assert_busy_while_held(sim.port)
+
+
 def test_port_missing_busy_or_forbidden(sim):
     with pytest.raises(RailError, match="not found.*rigd devices"):
         GrblRail(cfg_for("/dev/ttyNOPE0")).open()
-    holder = serial.serial_for_url(sim.port, exclusive=True)
-    try:
-        with pytest.raises(RailError, match="busy"):
-            GrblRail(cfg_for(sim.port)).open()
-    finally:
-        holder.close()
+    with pytest.raises(RailError, match="not found"):
+        GrblRail(cfg_for("grblsim://nobody")).open()
+    _assert_busy_while_held(sim.port)
 
     def forbidden(port, **kw):  # tests run as root, so EACCES comes through the seam
         raise serial.SerialException(errno.EACCES, f"could not open port {port}: [Errno 13] Permission denied")
@@ -224,9 +233,7 @@ def test_close_from_another_thread_unblocks_a_move(sim):
 
     t = threading.Thread(target=move)
     t.start()
-    end = time.monotonic() + 2
-    while sim.x < 10.0 and time.monotonic() < end:
-        time.sleep(0.01)
+    assert wait_until(lambda: sim.x >= 10.0), "the carriage never reached the jam"
     rail.close()
     t.join(timeout=2.0)  # far below the 30 s move timeout and the 5 s reply timeout
     assert not t.is_alive() and len(caught) == 1 and isinstance(caught[0], RailError)

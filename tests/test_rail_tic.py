@@ -7,11 +7,10 @@ import errno
 import pytest
 import usb.core
 
-from capture.rail import make_rail
 from capture.rail import tic as T
-from capture.rail.base import RailError
+from capture.rail.base import RailConfig, RailError
+from capture.rail.factory import make_rail
 from capture.rail.tic import TicRail, describe_errors, parse_variables, split32
-from rig.config import RailConfig
 from rig.errors import ConfigError
 from tests.mocks.fake_usb import FakeTic, FakeUsbBackend
 

@@ -1,23 +1,2 @@
-"""Linear rails of moving-eye rigs: one interface (:class:`Rail`), two backends, one factory."""
-
-from __future__ import annotations
-
-from capture.rail.base import Rail, RailError, RailState
-from rig.config import RailConfig
-from rig.errors import ConfigError
-
-__all__ = ["Rail", "RailError", "RailState", "make_rail"]
-
-
-def make_rail(cfg: RailConfig, **kwargs) -> Rail:
-    """Build the backend ``cfg.backend`` names (not opened). ``kwargs`` go to the backend
-    (test seams: ``serial_factory`` for grbl, ``backend``/``find`` for tic)."""
-    if cfg.backend == "grbl":
-        from capture.rail.grbl import GrblRail
-
-        return GrblRail(cfg, **kwargs)
-    if cfg.backend == "tic":
-        from capture.rail.tic import TicRail
-
-        return TicRail(cfg, **kwargs)
-    raise ConfigError(f"rail.backend: expected 'grbl' or 'tic', got {cfg.backend!r}")
+"""Linear rails of moving-eye rigs: one interface (:mod:`capture.rail.base`), two backends
+(:mod:`~capture.rail.grbl`, :mod:`~capture.rail.tic`), one factory (:mod:`~capture.rail.factory`)."""

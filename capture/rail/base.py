@@ -9,10 +9,37 @@ still allowed then (a moving-eye rig needs only the distances between stops), bu
 from __future__ import annotations
 
 import abc
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal, TypeVar
 
-from rig.config import RailConfig
+from rig.configfile import NON_NEGATIVE, POSITIVE, setting
 from rig.errors import ConfigError, DeviceError
+
+T = TypeVar("T")
+
+
+@dataclass
+class RailConfig:
+    """The linear rail of a moving-eye rig (the rig file's ``rail:``). Units: mm, s."""
+
+    backend: Literal["grbl", "tic"] = "grbl"
+    port: str | None = None  # serial device or a pyserial URL (grbl)
+    serial_number: str | None = None  # USB serial number (tic)
+    baudrate: int = setting(115200, POSITIVE)
+    steps_per_mm: float = setting(80.0, POSITIVE)
+    stops_mm: list[float] = setting(
+        check=(lambda v: len(v) >= 2, "a list of at least two stop positions"),
+        factory=lambda: [0.0, 40.0, 80.0])
+    speed_mm_s: float = setting(20.0, POSITIVE)
+    accel_mm_s2: float = setting(100.0, POSITIVE)
+    settle_s: float = setting(0.3, NON_NEGATIVE)
+    soft_limits_mm: list[float] = setting(
+        check=(lambda v: len(v) == 2 and v[0] < v[1], "[min, max] with min < max"),
+        factory=lambda: [0.0, 300.0])
+    home_on_start: bool = False
+    timeout_s: float = setting(30.0, POSITIVE)
 
 
 class RailError(DeviceError):
@@ -73,6 +100,21 @@ class Rail(abc.ABC):
     @abc.abstractmethod
     def stop(self) -> None:
         """Halt now (decelerate, then make the controller safe). Never raises for a dead link."""
+
+    def wait_for(self, step: Callable[[], T | None], timeout_s: float, timed_out: Callable[[], str],
+                 poll_s: float) -> T:
+        """The wait of a motion: call ``step()`` every ``poll_s`` s until it returns a result (it
+        raises itself for a fault); past ``timeout_s`` halt the rail and raise RailError with
+        the text ``timed_out()`` (which may name the last state ``step`` saw)."""
+        start = time.monotonic()
+        while True:
+            result = step()
+            if result is not None:
+                return result
+            if time.monotonic() - start > timeout_s:
+                self.stop()
+                raise RailError(timed_out())
+            time.sleep(poll_s)
 
     @abc.abstractmethod
     def close(self) -> None:

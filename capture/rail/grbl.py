@@ -20,11 +20,10 @@ from typing import Any
 
 import serial
 
-from capture.rail.base import Rail, RailError, RailState
-from rig.config import RailConfig
+from capture.rail.base import Rail, RailConfig, RailError, RailState
 from rig.errors import ConfigError
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("rigd.capture.rail.grbl")
 
 SOFT_RESET = b"\x18"
 FEED_HOLD = b"!"
@@ -450,16 +449,18 @@ class GrblRail(Rail):
         timeout = self.cfg.timeout_s if timeout_s is None else timeout_s
         feed = self.cfg.speed_mm_s * 60.0
         self._target = float(mm)
-        start = time.monotonic()
         self.command(f"G1 X{mm:.3f} F{feed:.1f}")
         # 'ok' only means queued: done is Idle at the target.
         tol = self.tolerance_mm()
         idle_elsewhere_since: float | None = None
-        st: dict[str, Any] = {}
-        while True:
+        last: dict[str, Any] = {"state": "?", "x": None}
+
+        def step() -> float | None:
+            nonlocal idle_elsewhere_since
             st = self.query_status()
             state = st["state"]
             x = self._x_of(st)
+            last.update(state=state, x=x)
             if state.startswith("Alarm") or self._alarm is not None:
                 code = self._alarm if self._alarm is not None else -1
                 raise RailError(f"rail {self.cfg.port}: move to {mm:g} mm stopped by {describe_alarm(code)}")
@@ -478,14 +479,14 @@ class GrblRail(Rail):
                     )
             else:
                 idle_elsewhere_since = None
-            if time.monotonic() - start > timeout:
-                self.stop()
-                raise RailError(
-                    f"rail {self.cfg.port}: did not reach {mm:g} mm within {timeout:.1f} s "
-                    f"(last state {state} at {x} mm); the rail was halted; check for a jam, "
-                    "rail.speed_mm_s and rail.timeout_s"
-                )
-            time.sleep(self._poll)
+            return None
+
+        def timed_out() -> str:
+            return (f"rail {self.cfg.port}: did not reach {mm:g} mm within {timeout:.1f} s "
+                    f"(last state {last['state']} at {last['x']} mm); the rail was halted; check "
+                    "for a jam, rail.speed_mm_s and rail.timeout_s")
+
+        return self.wait_for(step, timeout, timed_out, self._poll)
 
     def stop(self) -> None:
         """Feed hold, wait for the hold to complete, then soft reset (flushes the planner)."""

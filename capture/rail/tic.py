@@ -18,10 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from capture.rail.base import Rail, RailError, RailState
-from rig.config import RailConfig
+from capture.rail.base import Rail, RailConfig, RailError, RailState
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("rigd.capture.rail.tic")
 
 TIC_VENDOR = 0x1FFB
 TIC_PRODUCTS = {0x00B3: "T825", 0x00B5: "T834", 0x00BD: "T500", 0x00C3: "N825",
@@ -272,24 +271,25 @@ class TicRail(Rail):
         self._command(CMD_EXIT_SAFE_START)
 
     def _wait(self, done: Callable[[TicVariables], bool], what: str, timeout: float) -> TicVariables:
-        start = time.monotonic()
-        while True:
+        last: list[TicVariables] = []
+
+        def step() -> TicVariables | None:
             # The keep-alive: the Tic halts by itself if this stops arriving.
             self._command(CMD_RESET_COMMAND_TIMEOUT)
             v = self.read_variables()
+            last[:] = [v]
             if v.error_status & _FAULT_MASK:
                 self.stop()
                 raise RailError(f"{self._name}: {what} stopped: {describe_errors(v.error_status)}")
-            if done(v):
-                return v
-            if time.monotonic() - start > timeout:
-                self.stop()
-                raise RailError(
-                    f"{self._name}: {what} not finished within {timeout:.1f} s (at "
+            return v if done(v) else None
+
+        def timed_out() -> str:
+            v = last[0]
+            return (f"{self._name}: {what} not finished within {timeout:.1f} s (at "
                     f"{v.current_position / self.cfg.steps_per_mm:.3f} mm, {v.state_name}); the rail "
-                    "was halted and de-energized; check for a jam, rail.speed_mm_s and rail.timeout_s"
-                )
-            time.sleep(self._poll)
+                    "was halted and de-energized; check for a jam, rail.speed_mm_s and rail.timeout_s")
+
+        return self.wait_for(step, timeout, timed_out, self._poll)
 
     def home(self) -> None:
         v = self.read_variables()

@@ -44,12 +44,8 @@ rectify:
   crop_margin: 0.02
 buffer_capacity: 64
 finetune:
-  preset: small
-  crop: [256, 512]
-  batch: 2
-  lr: 1.0e-4
-  checkpoint_dir: /var/lib/rigd/checkpoints
-  checkpoint_every: 100
+  train: {preset: small, crop: [256, 512], batch: 2, lr: 1.0e-4}
+  loop: {checkpoint_dir: /var/lib/rigd/checkpoints, checkpoint_every: 100}
 rerun:
   sink: connect
   url: rerun+http://127.0.0.1:9876/proxy

@@ -13,16 +13,10 @@ rectify:
   width: 640
   height: 480
 buffer_capacity: 64
-finetune:
-  preset: small
-  crop: [256, 512]
-  batch: 2
-  lr: 1.0e-4
-  loss_mode: full
-  loss_weights: {photo: 1.0, unc: 0.01, mutual: 0.03, smooth: 0.03}
-  checkpoint_dir: checkpoints
-  checkpoint_every: 50
-  torch_threads: 1
+finetune:            # the learner's own configs: online.trainer.TrainConfig, LossConfig, LoopConfig
+  train: {preset: small, crop: [256, 512], batch: 2, lr: 1.0e-4}
+  loss: {mode: full, w_photo: 1.0, w_unc: 0.01, w_mutual: 0.03, w_smooth: 0.03}
+  loop: {checkpoint_dir: checkpoints, checkpoint_every: 50, torch_threads: 1}
 rerun:
   sink: save
   path: rigd.rrd

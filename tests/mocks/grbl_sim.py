@@ -1,8 +1,15 @@
-"""A GRBL 1.1 simulator on a pseudo-terminal: pyserial opens ``sim.port`` like a real board.
+"""A GRBL 1.1 simulator that pyserial opens at ``sim.port`` like a real board.
 
-The simulator thread sits on the pty master. It answers every line with ``ok``/``error:N``,
-real-time bytes (``?``, ``!``, ``~``, Ctrl-X) at once, and moves one X axis at the commanded
-feed in real time, so a move takes as long as it would. Faults on demand (attributes):
+Two transports. By default ``sim.port`` is a pyserial URL, ``grblsim://<n>``, served in process
+by :mod:`tests.mocks.protocol_grblsim` (registered in ``serial.protocol_handler_packages``): the
+client's open, reads and writes call straight into the simulator, so an open is seen the moment
+it happens and a test does not depend on thread scheduling. With ``pty=True`` the simulator sits
+on the master of a real pseudo-terminal (``sim.port`` is ``/dev/pts/N``) in its own thread, for the
+real-port path (exclusive locks, termios).
+
+It answers every line with ``ok``/``error:N``, real-time bytes (``?``, ``!``, ``~``, Ctrl-X) at
+once, and moves one X axis at the commanded feed in real time, so a move takes as long as it
+would. Faults on demand (attributes):
 
 - ``banner_on_open``: print the banner when a client opens the port (an Arduino's DTR reset);
   otherwise only after a soft reset (a board without auto-reset);
@@ -13,13 +20,14 @@ feed in real time, so a move takes as long as it would. Faults on demand (attrib
 - ``disconnect_mid_move``: close the pty half-way through the next move (cable pulled);
 - ``inject(data)``: write raw bytes to the client.
 
-While nobody has the slave side open, reading the master fails with EIO; the thread uses that
-to notice opens and closes.
+On the pty, while nobody has the slave side open, reading the master fails with EIO; the thread
+uses that to notice opens and closes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import re
 import select
@@ -27,18 +35,36 @@ import threading
 import time
 import tty
 
+import serial
+
 BANNER = b"\r\nGrbl 1.1h ['$' for help]\r\n"
+SCHEME = "grblsim"
+_REGISTRY: dict[str, GrblSim] = {}  # grblsim://<name> → simulator
+_names = itertools.count()
+
+if "tests.mocks" not in serial.protocol_handler_packages:
+    serial.protocol_handler_packages.append("tests.mocks")  # → tests/mocks/protocol_grblsim.py
+
+
+def lookup(url: str) -> GrblSim:
+    """The simulator behind ``grblsim://<name>``; SerialException(ENOENT) when there is none."""
+    import errno
+
+    name = url.split("://", 1)[-1]
+    sim = _REGISTRY.get(name)
+    if sim is None or sim._closed:
+        raise serial.SerialException(errno.ENOENT, f"could not open port {url}: No such file or directory")
+    return sim
 
 
 class GrblSim:
     def __init__(self, *, banner_on_open: bool = False, alarm_on_boot: bool = False,
                  homing_enabled: bool = False, steps_per_mm: float = 80.0, max_travel: float = 300.0,
                  home_time_s: float = 0.05, report_wpos: bool = False, wco_x: float = 0.0,
-                 boot_noise: bytes = b""):
-        self.master, slave = os.openpty()
-        tty.setraw(slave)
-        self.port = os.ttyname(slave)
-        os.close(slave)
+                 boot_noise: bytes = b"", pty: bool = False):
+        self.pty = pty
+        self._out = bytearray()  # in process: bytes for the client
+        self._out_cv = threading.Condition()
         self.banner_on_open = banner_on_open
         self.boot_noise = boot_noise  # bytes a booting board emits before its banner
         self.homing_enabled = homing_enabled
@@ -71,8 +97,18 @@ class GrblSim:
         self._closed = False
         self._homing_until: float | None = None
         self._last_tick = time.monotonic()
-        self._thread = threading.Thread(target=self._loop, name="grbl-sim", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+        if pty:
+            self.master, slave = os.openpty()
+            tty.setraw(slave)
+            self.port = os.ttyname(slave)
+            os.close(slave)
+            self._thread = threading.Thread(target=self._loop, name="grbl-sim", daemon=True)
+            self._thread.start()
+        else:
+            name = str(next(_names))
+            _REGISTRY[name] = self
+            self.port = f"{SCHEME}://{name}"
 
     # ---- test controls ---------------------------------------------------------------
     def inject(self, data: bytes) -> None:
@@ -80,8 +116,10 @@ class GrblSim:
 
     def close(self) -> None:
         self._running = False
-        self._thread.join(timeout=2.0)
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
         self._close_master()
+        _REGISTRY.pop(self.port.split("://", 1)[-1], None)
 
     def __enter__(self) -> GrblSim:
         return self
@@ -95,16 +133,73 @@ class GrblSim:
 
     # ---- plumbing --------------------------------------------------------------------
     def _close_master(self) -> None:
+        """Hang up (the cable pulled, or the test's end)."""
         if not self._closed:
             self._closed = True
-            with contextlib.suppress(OSError):
-                os.close(self.master)
+            if self.pty:
+                with contextlib.suppress(OSError):
+                    os.close(self.master)
+            with self._out_cv:
+                self._out_cv.notify_all()
 
     def _send(self, data: bytes) -> None:
         if self._closed or self.silent:
             return
-        with contextlib.suppress(OSError):
-            os.write(self.master, data)
+        if self.pty:
+            with contextlib.suppress(OSError):
+                os.write(self.master, data)
+            return
+        with self._out_cv:
+            self._out += data
+            self._out_cv.notify_all()
+
+    # ---- the in-process client side (tests.mocks.protocol_grblsim) --------------------
+    def attach(self) -> None:
+        """A client opened the port: like an Arduino's DTR reset, boot (banner) if so set."""
+        if self._closed:
+            raise serial.SerialException("the simulator is closed")
+        with self._out_cv:
+            self._out.clear()
+        self.client_open = True
+        self.opens += 1
+        self._last_tick = time.monotonic()
+        if self.banner_on_open:
+            self._boot()
+
+    def detach(self) -> None:
+        self.client_open = False
+
+    def receive(self, data: bytes) -> None:
+        if self._closed:
+            raise serial.SerialException("write failed: device disconnected")
+        self._tick()
+        for b in data:
+            self._byte(bytes([b]))
+
+    def take(self, size: int, timeout: float | None) -> bytes:
+        """Up to ``size`` bytes, waiting at most ``timeout`` s; the carriage moves meanwhile."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._tick()
+            with self._out_cv:
+                if self._out:
+                    data = bytes(self._out[:size])
+                    del self._out[:size]
+                    return data
+                if self._closed:
+                    raise serial.SerialException("read failed: device disconnected")
+                left = None if end is None else end - time.monotonic()
+                if left is not None and left <= 0:
+                    return b""
+                self._out_cv.wait(0.005 if left is None else min(0.005, left))
+
+    def waiting(self) -> int:
+        self._tick()
+        return len(self._out)
+
+    def drop_input(self) -> None:
+        with self._out_cv:
+            self._out.clear()
 
     def _line(self, text: str) -> None:
         self._send(text.encode() + b"\r\n")

@@ -16,9 +16,9 @@ import numpy as np
 import torch
 
 from online.checkpoint import load_network, resolve_checkpoint
-from online.commands import add_device_arg, apply_threads
 from online.network import LOG_SIGMA_LIMIT, match_many
 from online.trainer import resolve_device
+from rig.app.commands.args import add_device_arg, apply_threads
 from rig.errors import DataError
 
 

@@ -7,9 +7,10 @@ import logging
 import sys
 import time
 
+from rig.app.commands.args import add_rig_arg
 from rig.errors import ConfigError
 
-log = logging.getLogger("rigd.capture")
+log = logging.getLogger("rigd.app.commands.capture")
 
 
 def add_parser(sub) -> None:
@@ -19,7 +20,7 @@ def add_parser(sub) -> None:
         description="Capture view sets from the rig, rectify them when a calibration is configured, "
         "and write each scene atomically as DIR/<scene id>/<view>.png + meta.json.",
     )
-    p.add_argument("--rig", help="rig YAML file (default: the built-in simulated rig)")
+    add_rig_arg(p)
     p.add_argument("--out", required=True, help="output folder for scenes")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--scenes", type=int, help="stop after N scenes")
@@ -44,13 +45,12 @@ def run(args: argparse.Namespace) -> int:
     READY=1 / STATUS= / WATCHDOG=1 / STOPPING=1 when run as a Type=notify service."""
     import threading
 
+    from capture.factory import make_source
+    from capture.pipeline import Pipeline
     from capture.recorder import SceneWriter
-    from capture.source import make_source
-    from rig.config import load_rig
-    from rig.daemon import PacedSource
-    from rig.pipeline import Pipeline
-    from rig.sdnotify import Notifier
-    from rig.signals import GracefulStop
+    from rig.app.config import load_rig
+    from rig.app.sdnotify import Notifier
+    from rig.app.signals import GracefulStop
 
     if args.scenes is not None and args.scenes <= 0:
         raise ConfigError(f"--scenes: expected a positive number of scenes, got {args.scenes}")
@@ -62,8 +62,6 @@ def run(args: argparse.Namespace) -> int:
     writer = SceneWriter(args.out)
     source = make_source(cfg)
     rectifier = _rectifier(cfg, source, args.raw)
-    if cfg.kind == "sim":
-        source = PacedSource(source, cfg.sim.fps)  # a real rig's pace, not a spinning renderer
     notifier = Notifier.from_env()
     enough = threading.Event()
     lock = threading.Lock()
@@ -86,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         notifier.ready(f"recording to {args.out}")
         wd = notifier.watchdog_interval_s
         tick = min(1.0, wd) if wd else 1.0
-        while not stop.requested and not enough.is_set():
+        while not stop.requested and not enough.is_set() and pipe.failed is None:
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
             stop.event.wait(tick)
@@ -112,13 +110,16 @@ def run(args: argparse.Namespace) -> int:
         f"({writer.bytes_written / 1e6:.1f} MB, {writer.written / max(dt, 1e-9):.2f} scenes/s){why}"
         + (f"; {dropped} scene(s) dropped (the disk was slower than the rig)" if dropped else "")
     )
-    return 1 if stuck else 0
+    if pipe.failed is not None:
+        log.error("capture stopped: a pipeline stage failed (%s: %s)", type(pipe.failed).__name__,
+                  pipe.failed)
+    return 1 if stuck or pipe.failed is not None else 0
 
 
 def _rectifier(cfg, source, raw: bool):
     """The daemon's rectify stage, except that capture may record raw frames: with --raw, or
     (with a warning) when a raw rig has no calibration yet — e.g. to collect data to calibrate."""
-    from rig.daemon import make_rectifier
+    from calibration.rectify import rectifier_for
 
     if raw or source.rectified:
         return None
@@ -129,4 +130,4 @@ def _rectifier(cfg, source, raw: bool):
             cfg.name,
         )
         return None
-    return make_rectifier(cfg, source)
+    return rectifier_for(cfg, source)

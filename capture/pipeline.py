@@ -5,10 +5,13 @@ Each stage is one thread; stages hand over through :class:`Mailbox`, a small bou
 slow rectifier, a busy trainer or a slow disk never stalls the source's own camera reader
 threads, and the buffer always receives the freshest scenes.
 
-Faults: an exception from ``source.capture()`` (camera unplugged, rail error) is counted and
-logged, the source is re-opened after a back-off (0.25 s doubling to 2 s), and the pipeline
-carries on; a source that stalls simply yields nothing for a while. The fine-tuning loop keeps
-training on what the buffer holds either way.
+Faults: a device fault from ``source.capture()`` (:data:`rig.errors.DEVICE_FAULTS`: a camera
+unplugged, a rail error) is counted and logged, the source is re-opened after a back-off (0.25 s
+doubling to 2 s), and the pipeline carries on; a source that stalls simply yields nothing for a
+while, and the fine-tuning loop keeps training on what the buffer holds. A scene that does not
+fit (``DataError``) is counted and skipped. Anything else — a programming error, a
+``ConfigError`` such as a rail move beyond its limits — is logged with its traceback and stops
+the pipeline; ``failed`` holds it and the daemon exits non-zero (systemd restarts it).
 
 Per-stage counters: ``in``, ``out``, ``dropped``, ``errors`` and the output rate (items/s over
 the last 32 items), from :meth:`Pipeline.stats`.
@@ -29,42 +32,12 @@ import numpy as np
 from capture.multiview import Multiview
 from capture.ringbuffer import RingBuffer
 from capture.source import RigSource
-from rig.errors import DataError
+from rig.errors import DEVICE_FAULTS, DataError
+from rig.mailbox import Mailbox
 
-log = logging.getLogger("rigd.pipeline")
+log = logging.getLogger("rigd.capture.pipeline")
 
-_CLOSED = object()
-
-
-class Mailbox:
-    """Bounded FIFO hand-off between two threads; ``put`` never blocks (drops the oldest)."""
-
-    def __init__(self, capacity: int = 2):
-        self._items: collections.deque = collections.deque()
-        self.capacity = capacity
-        self._cv = threading.Condition()
-        self.dropped = 0
-
-    def put(self, item) -> bool:
-        """Add ``item``; False when the oldest queued item was dropped to make room."""
-        with self._cv:
-            dropped = len(self._items) >= self.capacity
-            if dropped:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-            self._cv.notify()
-            return not dropped
-
-    def get(self, timeout: float) -> object | None:
-        """The oldest item, or None after ``timeout`` s without one."""
-        with self._cv:
-            if not self._items:
-                self._cv.wait(timeout)
-            return self._items.popleft() if self._items else None
-
-    def __len__(self) -> int:
-        return len(self._items)
+BACKOFF_S = (0.25, 2.0)  # first and longest wait before reopening a faulted source
 
 
 @dataclass
@@ -163,16 +136,21 @@ class Pipeline:
         self.last_grab_ns: int | None = None
         self.reopens = 0
         self.finished = threading.Event()  # set when max_scenes were captured (or source ended)
+        self.failed: BaseException | None = None  # a stage's programming or config error
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self, open_source: bool = True) -> Pipeline:
         """Start the stage threads (opening the source unless the caller already did)."""
         if open_source:
             self.source.open()
-        targets = [("capture", self._capture_loop), ("rectify", self._rectify_loop),
-                   ("buffer", self._buffer_loop)]
-        if self.record is not None:
-            targets.append(("record", self._record_loop))
+        targets = [
+            ("capture", self._capture_loop),
+            ("rectify", lambda: self._stage("rectify", self._raw, 0, self._rectify)),
+            ("buffer", lambda: self._stage("buffer", self._rect, 1, self._buffer)),
+        ]
+        if self.record is not None:  # a full disk costs scenes, not the run
+            targets.append(("record", lambda: self._stage("record", self._rec_box, 2,
+                                                          self._record_one, (DataError, OSError))))
         for name, fn in targets:
             t = threading.Thread(target=self._guard(name, fn), name=f"pipeline-{name}", daemon=True)
             t.start()
@@ -196,26 +174,27 @@ class Pipeline:
         self._threads = [t for t in self._threads if t.is_alive()]
         return stuck
 
-    @property
-    def running(self) -> bool:
-        return not self._stop.is_set()
-
     def threads_alive(self) -> int:
         return sum(t.is_alive() for t in self._threads)
 
     def _guard(self, name: str, fn: Callable[[], None]) -> Callable[[], None]:
+        """Run a stage; anything but a device fault or a rejected scene — a programming error, a
+        ConfigError — is logged with its traceback and stops the whole pipeline (``failed``)."""
         def run() -> None:
             try:
                 fn()
-            except Exception:  # a programming error: keep the traceback, stop this stage
-                log.exception("pipeline: stage %s crashed", name)
+            except Exception as e:
+                log.exception("pipeline: stage %s failed; stopping the pipeline", name)
                 self.stages[name].errors += 1
+                if self.failed is None:
+                    self.failed = e
+                self._stop.set()
         return run
 
     # -- stages --------------------------------------------------------------------------------
     def _capture_loop(self) -> None:
         st = self.stages["capture"]
-        backoff = 0.25
+        backoff = BACKOFF_S[0]
         while not self._stop.is_set():
             try:
                 mv = self.source.capture()
@@ -231,7 +210,7 @@ class Pipeline:
                 st.last_error = f"{type(e).__name__}: {e}"
                 log.warning("pipeline: view set rejected (%s)", e)
                 continue
-            except Exception as e:
+            except DEVICE_FAULTS as e:
                 if self._stop.is_set():
                     return
                 st.errors += 1
@@ -239,10 +218,14 @@ class Pipeline:
                 log.warning("pipeline: capture failed (%s); reopening in %.2f s", st.last_error, backoff)
                 if self._stop.wait(backoff):
                     return
-                backoff = min(2.0, backoff * 2)
+                backoff = min(BACKOFF_S[1], backoff * 2)
                 self._reopen()
                 continue
-            backoff = 0.25
+            except Exception:
+                if self._stop.is_set():  # a source closed under a blocking capture() at shutdown
+                    return
+                raise
+            backoff = BACKOFF_S[0]
             st.n_in += 1
             self.last_skew_ns = mv.skew_ns
             self._raw.put(mv)
@@ -257,82 +240,53 @@ class Pipeline:
             self.source.open()
             self.reopens += 1
             log.info("pipeline: source reopened (%d)", self.reopens)
-        except Exception as e:
+        except DEVICE_FAULTS as e:
             self.stages["capture"].errors += 1
             log.warning("pipeline: reopening the source failed: %s", e)
 
-    def _drain_get(self, box: Mailbox, upstream_done: Callable[[], bool]):
-        """Next item, or _CLOSED once stopping and upstream has nothing more to hand over."""
+    def _stage(self, name: str, inbox: Mailbox, upstream: int, work: Callable[[Multiview], bool],
+               faults: tuple[type[BaseException], ...] = (DataError,)) -> None:
+        """The loop of a downstream stage: take from ``inbox`` until stopping and the upstream
+        thread (index ``upstream``) has ended with nothing left; ``work`` returns False to not
+        count the item out. ``faults`` (a scene that does not fit) are counted and skipped."""
+        st = self.stages[name]
+        up = self._threads[upstream]
         while True:
-            item = box.get(0.1)
-            if item is not None:
-                return item
-            if self._stop.is_set() and upstream_done():
-                return _CLOSED
-
-    def _rectify_loop(self) -> None:
-        st = self.stages["rectify"]
-        capture = self._threads[0]
-        while True:
-            mv = self._drain_get(self._raw, lambda: not capture.is_alive())
-            if mv is _CLOSED:
-                return
+            mv = inbox.get(0.1)
+            if mv is None:
+                if self._stop.is_set() and not up.is_alive() and not len(inbox):
+                    return
+                continue
             st.n_in += 1
             try:
-                if not mv.rectified and self.rectifier is not None:
-                    mv = self.rectifier(mv)
-                if not mv.rectified and self.require_rectified:
-                    raise ValueError("scene is not rectified and no rectifier is set")
-                if self.size is not None and mv.rectified:
-                    mv = resize_multiview(mv, *self.size)
-            except Exception as e:
+                done = work(mv)
+            except faults as e:
                 st.errors += 1
                 st.last_error = f"{type(e).__name__}: {e}"
-                log.warning("pipeline: rectify of scene %d failed: %s", mv.seq, st.last_error)
+                log.warning("pipeline: %s of scene %d failed: %s", name, mv.seq, st.last_error)
                 continue
-            self._rect.put(mv)
-            st.mark_out()
+            if done is not False:
+                st.mark_out()
 
-    def _buffer_loop(self) -> None:
-        st = self.stages["buffer"]
-        rectify = self._threads[1]
-        while True:
-            mv = self._drain_get(self._rect, lambda: not rectify.is_alive())
-            if mv is _CLOSED:
-                return
-            st.n_in += 1
-            accepted = True
-            if self.buffer is not None:
-                try:
-                    accepted = self.buffer.push(mv)
-                except Exception as e:
-                    st.errors += 1
-                    st.last_error = f"{type(e).__name__}: {e}"
-                    log.warning("pipeline: buffer rejected scene %d: %s", mv.seq, e)
-                    continue
-            self.last_grab_ns = max(mv.timestamps_ns.values()) if mv.timestamps_ns else None
-            if self.record is not None:
-                self._rec_box.put(mv)
-            if self.on_scene is not None:
-                self.on_scene(mv, accepted)
-            st.mark_out()
+    def _rectify(self, mv: Multiview) -> None:
+        if not mv.rectified and self.rectifier is not None:
+            mv = self.rectifier(mv)
+        if not mv.rectified and self.require_rectified:
+            raise DataError("scene is not rectified and no rectifier is set")
+        if self.size is not None and mv.rectified:
+            mv = resize_multiview(mv, *self.size)
+        self._rect.put(mv)
 
-    def _record_loop(self) -> None:
-        st = self.stages["record"]
-        buffer_thread = self._threads[2]
-        while True:
-            mv = self._drain_get(self._rec_box, lambda: not buffer_thread.is_alive())
-            if mv is _CLOSED:
-                return
-            st.n_in += 1
-            try:
-                self.record(mv)
-            except Exception as e:
-                st.errors += 1
-                st.last_error = f"{type(e).__name__}: {e}"
-                log.warning("pipeline: recording scene %d failed: %s", mv.seq, e)
-                continue
-            st.mark_out()
+    def _buffer(self, mv: Multiview) -> None:
+        accepted = self.buffer.push(mv) if self.buffer is not None else True
+        self.last_grab_ns = max(mv.timestamps_ns.values()) if mv.timestamps_ns else None
+        if self.record is not None:
+            self._rec_box.put(mv)
+        if self.on_scene is not None:
+            self.on_scene(mv, accepted)
+
+    def _record_one(self, mv: Multiview) -> None:
+        self.record(mv)
 
     # -- reporting -----------------------------------------------------------------------------
     def stats(self) -> dict[str, float]:

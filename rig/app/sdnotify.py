@@ -13,7 +13,7 @@ import logging
 import os
 import socket
 
-log = logging.getLogger("rigd.sdnotify")
+log = logging.getLogger("rigd.app.sdnotify")
 
 
 class Notifier:
@@ -81,9 +81,6 @@ class Notifier:
 
     def stopping(self, status: str | None = None) -> bool:
         return self.notify(STOPPING=1, **({"STATUS": status} if status else {}))
-
-    def extend_timeout(self, seconds: float) -> bool:
-        return self.notify(EXTEND_TIMEOUT_USEC=int(seconds * 1e6))
 
     def close(self) -> None:
         if self._sock is not None:

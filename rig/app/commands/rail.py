@@ -6,11 +6,13 @@ import argparse
 import dataclasses
 import logging
 
-from capture.rail import make_rail
-from rig.config import RailConfig, load_rig
+from capture.rail.base import RailConfig
+from capture.rail.factory import make_rail
+from rig.app.commands.args import add_rig_arg
+from rig.app.config import load_rig
 from rig.errors import ConfigError
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("rigd.app.commands.rail")
 
 
 def add_parser(subparsers) -> None:
@@ -22,7 +24,7 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("action", choices=("status", "home", "move", "unlock", "stop"))
     p.add_argument("mm", nargs="?", type=float, help="target position in mm (for move)")
-    p.add_argument("--rig", help="rig file with a rail section (default: none)")
+    add_rig_arg(p, "rig file with a rail section (default: none)")
     p.add_argument("--port", help="override rail.port (a device or pyserial URL)")
     p.add_argument("--backend", choices=("grbl", "tic"), help="override rail.backend")
     p.add_argument("--serial-number", help="override rail.serial_number (tic)")

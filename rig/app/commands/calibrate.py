@@ -18,9 +18,10 @@ from pathlib import Path
 
 import cv2
 
+from rig.app.commands.args import add_rig_arg
 from rig.errors import ConfigError, DataError
 
-log = logging.getLogger("rigd.calibrate")
+log = logging.getLogger("rigd.app.commands.calibrate")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -32,8 +33,8 @@ def add_parser(sub) -> None:
         description=__doc__.split("\n\n", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--rig", help="rig YAML file: its views, kind, working size and crop margin "
-                   "(default: views from the image folders, multi-eye)")
+    add_rig_arg(p, "rig YAML file: its views, kind, working size and crop margin "
+                "(default: views from the image folders, multi-eye)")
     p.add_argument("--images", required=True, metavar="DIR",
                    help="board images DIR/<view>/<frame>.png (--collect writes them here)")
     p.add_argument("--board", required=True, metavar="SPEC",
@@ -119,13 +120,13 @@ def run(args: argparse.Namespace) -> int:
     from calibration.pipeline import calibrate_rig, detect_views
     from calibration.rectify import Rectifier
     from calibration.report import build_report, format_report, preview_image, save_report
-    from calibration.views import rig_order
-    from rig.config import load_rig
+    from rig.app.config import load_rig
+    from rig.views import rig_order
 
     board = parse_board(args.board)
     cfg = load_rig(args.rig) if args.rig else None
     if args.collect:
-        from calibration.commands.collect import collect
+        from calibration.collect import collect
 
         if cfg is None:  # live capture needs a rig: the built-in sim (raw cameras, board shown)
             cfg = load_rig(None)

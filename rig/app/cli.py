@@ -1,4 +1,4 @@
-"""The `rigd` command line: one entry point, subcommands contributed by each package.
+"""The `rigd` command line: one entry point, one module per subcommand in :mod:`rig.app.commands`.
 
 Each command module exposes ``add_parser(subparsers)`` (which sets ``func``) and ``run(args) ->
 int``. Project errors (:class:`rig.errors.RigdError`) are printed as one line without a
@@ -13,39 +13,20 @@ import logging
 import sys
 
 from rig import __version__
+from rig.app.commands.args import add_log_level_arg
 from rig.errors import RigdError
 
 # Command name → module, in `rigd --help` order. Only the module of the command being run is
 # imported (the learner's pull in torch, seconds of start-up that `rigd devices` need not pay).
-COMMANDS = {
-    "capture": "rig.commands.capture",
-    "finetune": "rig.commands.finetune",
-    "devices": "capture.commands.devices",
-    "rail": "capture.commands.rail",
-    "calibrate": "calibration.commands.calibrate",
-    "train": "online.commands.train",
-    "eval": "online.commands.eval",
-    "infer": "online.commands.infer",
-}
-COMMAND_MODULES = tuple(COMMANDS.values())
+COMMANDS = {name: f"rig.app.commands.{name}" for name in
+            ("capture", "finetune", "devices", "rail", "calibrate", "train", "eval", "infer")}
 
-LOG_LEVELS = ("debug", "info", "warning", "error")
 log = logging.getLogger("rigd")
 
 
 def _load_commands(only: str | None = None) -> list:
-    modules = []
-    for command, name in COMMANDS.items():
-        if only is not None and command != only:
-            continue
-        try:
-            modules.append(importlib.import_module(name))
-        except ModuleNotFoundError as e:
-            # A command whose module is not installed in this build is left out; a missing
-            # dependency *inside* a command module is a real error and keeps its traceback.
-            if e.name is None or not name.startswith(e.name):
-                raise
-    return modules
+    return [importlib.import_module(name) for command, name in COMMANDS.items()
+            if only is None or command == only]
 
 
 def _command_in(argv: list[str]) -> str | None:
@@ -66,30 +47,37 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         description="Multiscopic stereo rig daemon: capture, calibrate, fine-tune online, stream to Rerun.",
     )
     parser.add_argument("--version", action="version", version=f"rigd {__version__}")
-    parser.add_argument(
-        "--log-level",
-        default="info",
-        choices=LOG_LEVELS,
-        help="log verbosity (logs go to stderr, one line per event)",
-    )
+    add_log_level_arg(parser, default="info")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in _load_commands(only):
         module.add_parser(sub)
     for cmd in sub.choices.values():
-        # `rigd finetune --log-level debug` reads better than `rigd --log-level debug finetune`;
-        # SUPPRESS so that an absent sub-option does not hide the global one.
-        if not any("--log-level" in a.option_strings for a in cmd._actions):
-            cmd.add_argument("--log-level", choices=LOG_LEVELS, default=argparse.SUPPRESS, help="log verbosity")
+        # `rigd finetune --log-level debug` reads better than `rigd --log-level debug finetune`
+        add_log_level_arg(cmd)
     return parser
 
 
+class StderrHandler(logging.StreamHandler):
+    """Writes each record to ``sys.stderr`` as it is *then*, not to the stream that was stderr
+    when logging was set up: a thread logging after the caller swapped and closed stderr (a test
+    runner's capture, an embedding program) must not hit a closed file."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 def setup_logging(level: str) -> None:
-    logging.basicConfig(
-        level=getattr(logging, level.upper()),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-        force=True,
-    )
+    handler = StderrHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=getattr(logging, level.upper()), handlers=[handler], force=True)
 
 
 def main(argv: list[str] | None = None) -> int:

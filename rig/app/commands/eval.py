@@ -15,13 +15,14 @@ import numpy as np
 import torch
 
 from online.checkpoint import load_network, resolve_checkpoint
-from online.commands import add_device_arg, apply_threads
 from online.data import SceneDataset
 from online.metrics import METRIC_NAMES, disparity_metrics, mean_metrics
 from online.network import match
 from online.sgbm import sgbm_disparity
 from online.trainer import resolve_device
+from rig.app.commands.args import add_device_arg, apply_threads
 from rig.errors import DataError
+from rig.views import reference_view
 
 
 def add_parser(subparsers) -> None:
@@ -75,7 +76,7 @@ def run(args) -> int:
         if "disparity" not in item or not (item["disparity"] > 0).any():
             print(f"skipping {name}: no ground truth")
             continue
-        side = "right" if "right" in item["images"] else [v for v in item["images"] if v != "center"][0]
+        side = reference_view(item["images"])
         c, s = item["images"]["center"], item["images"][side]
         t0 = time.perf_counter()
         if method == "sgbm":

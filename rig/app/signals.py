@@ -11,7 +11,7 @@ import os
 import signal
 import threading
 
-log = logging.getLogger("rigd.signals")
+log = logging.getLogger("rigd.app.signals")
 
 HANDLED = (signal.SIGTERM, signal.SIGINT)
 

@@ -23,11 +23,13 @@ import numpy as np
 
 from calibration.board import BoardDetection, BoardDetector, BoardSpec
 from calibration.extrinsics import choose_reference
+from capture.factory import make_source, sim_config
 from capture.multiview import Multiview
-from capture.source import RigSource, SimSource, make_source
+from capture.sim_source import SimSource
+from capture.source import RigSource
 from rig.errors import DataError
 
-log = logging.getLogger("rigd.calibrate")
+log = logging.getLogger("rigd.calibration.collect")
 
 #: Accept a view set only if its reference corners moved by this fraction of the image diagonal
 #: (mean over corners) from every accepted one.
@@ -41,7 +43,7 @@ class SimBoardSource(SimSource):
     SimSource (same raw cameras, all camera fields from the rig file) with an empty scene."""
 
     def __init__(self, cfg, board: BoardSpec, seed: int | None = None):
-        super().__init__(cfg, output="raw", n_surfaces=0)
+        super().__init__(sim_config(cfg), output="raw", n_surfaces=0)
         self.board = board
         self.seed = cfg.sim.seed if seed is None else seed
         self._poses: list = []

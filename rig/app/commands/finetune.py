@@ -4,7 +4,7 @@
                   [--rerun save FILE.rrd | connect [URL] | serve] [--log-level L]
     rigd finetune --data DIR ...
 
-Runs the daemon (:mod:`rig.daemon`) in the foreground — the systemd unit runs exactly this —
+Runs the daemon (:mod:`rig.app.daemon`) in the foreground — the systemd unit runs exactly this —
 and ends with a summary of how the disparity error moved (on the sim rig, which knows the
 ground truth).
 """
@@ -16,9 +16,10 @@ import json
 import logging
 from dataclasses import replace
 
+from rig.app.commands.args import add_device_arg, add_rig_arg
 from rig.errors import ConfigError
 
-log = logging.getLogger("rigd.finetune")
+log = logging.getLogger("rigd.app.commands.finetune")
 
 
 def add_parser(sub) -> None:
@@ -32,7 +33,7 @@ def add_parser(sub) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--live", action="store_true", help="train on the live rig")
     src.add_argument("--data", metavar="DIR", help="train on scenes recorded by `rigd capture`")
-    p.add_argument("--rig", help="rig YAML file (default: the built-in simulated rig)")
+    add_rig_arg(p)
     p.add_argument("--checkpoint", help="starting weights when the checkpoint folder has none yet")
     p.add_argument("--checkpoint-dir", help="where latest.pt / last_good.pt live "
                    "(default: finetune.checkpoint_dir of the rig file)")
@@ -45,20 +46,14 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--record", metavar="DIR", help="also record the rectified scenes to DIR "
                    "(as `rigd capture` does; dropped, not waited for, when the disk is slow)")
-    p.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    add_device_arg(p, threads=False)
     p.add_argument("--summary-json", metavar="FILE", help="also write the final summary as JSON")
-    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"),
-                   default=argparse.SUPPRESS, help="log verbosity")
     p.set_defaults(func=run)
 
 
 def stream_config(rerun_args: list[str] | None, cfg):
     """StreamConfig from ``--rerun`` words over the rig file's ``rerun`` section."""
-    from online.stream import StreamConfig
-
-    r = cfg.rerun
-    sc = StreamConfig(sink=r.sink, path=r.path, url=r.url, bind=r.bind, port=r.port,
-                      web_port=r.web_port)
+    sc = cfg.rerun
     if not rerun_args:
         return sc
     kind, rest = rerun_args[0], rerun_args[1:]
@@ -84,9 +79,9 @@ def stream_config(rerun_args: list[str] | None, cfg):
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.config import load_rig
-    from rig.daemon import Daemon, DaemonOptions, format_summary
-    from rig.signals import GracefulStop
+    from rig.app.config import load_rig
+    from rig.app.daemon import Daemon, DaemonOptions
+    from rig.app.signals import GracefulStop
 
     if args.steps is not None and args.steps <= 0:
         raise ConfigError(f"--steps: expected a positive number of steps, got {args.steps}")
@@ -108,3 +103,29 @@ def run(args: argparse.Namespace) -> int:
         with open(args.summary_json, "w", encoding="utf-8") as f:
             json.dump(daemon.result, f, indent=2, default=float)
     return status
+
+
+def format_summary(result: dict) -> str:
+    """The closing lines: steps, checkpoints, and how the disparity error moved (sim rig)."""
+    lines = [
+        f"fine-tuned {result.get('steps_run', 0)} step(s): step {result.get('start_step')} → "
+        f"{result.get('end_step')} ({result.get('skipped_steps', 0)} skipped, "
+        f"{result.get('rollbacks', 0)} rollback(s)); stopped: {result.get('stop_reason')}",
+        f"  {result.get('started_from', '')}",
+        f"  capture errors {int(result.get('capture_errors', 0))}, source reopens "
+        f"{int(result.get('source_reopens', 0))}, stream frames dropped "
+        f"{int(result.get('stream_dropped_queue', 0) + result.get('stream_dropped_offline', 0))}"
+        f" of {int(result.get('stream_submitted', 0))}",
+    ]
+    s, e = result.get("start"), result.get("end")
+    if s and e:
+        lines.append(
+            f"  disparity error on {result.get('eval_scenes')} fixed sim scene(s): "
+            f"EPE {s['epe']:.3f} → {e['epe']:.3f} px, Bad-2 {s['bad2']:.2f} → {e['bad2']:.2f} %"
+        )
+    elif s:
+        lines.append(f"  disparity error at start: EPE {s['epe']:.3f} px, Bad-2 {s['bad2']:.2f} % "
+                     "(not re-scored: the stop left no time)")
+    else:
+        lines.append("  no ground truth on this rig: disparity error not measured")
+    return "\n".join(lines)

@@ -10,7 +10,7 @@ capture; let the training thread finish its step; write the checkpoint; score th
 evaluation scenes again when time allows (the start/end summary); flush and close the
 recording; exit 0 — all within ``stop_timeout_s`` (10 s, systemd's default TimeoutStopSec is
 90 s). A guard timer ends the process with status 1 if a stage hangs past the bound. A second
-signal exits at once (:class:`rig.signals.GracefulStop`).
+signal exits at once (:class:`rig.app.signals.GracefulStop`).
 """
 
 from __future__ import annotations
@@ -19,20 +19,25 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from calibration.rectify import rectifier_for
+from capture.factory import make_source
 from capture.multiview import Multiview
+from capture.pipeline import Pipeline, resize_multiview
 from capture.ringbuffer import RingBuffer
-from capture.source import RigSource, make_source
-from online.finetune import FinetuneLoop, LoopConfig, resume
+from capture.scene_source import SceneDirSource
+from capture.source import RigSource
+from online.finetune import FinetuneLoop, resume
 from online.stream import RerunStream, StreamConfig, StreamFrame
-from rig.config import RigConfig
-from rig.errors import ConfigError, DataError
-from rig.pipeline import Pipeline, resize_multiview
-from rig.sdnotify import Notifier
+from rig.app.config import RigConfig
+from rig.app.sdnotify import Notifier
+from rig.errors import DEVICE_FAULTS, DataError
 
-log = logging.getLogger("rigd.daemon")
+log = logging.getLogger("rigd.app.daemon")
+
+FIRST_SCENE_TIMEOUT_S = 30.0  # device faults of the first capture are retried this long
 
 
 @dataclass
@@ -56,121 +61,8 @@ class DaemonOptions:
     log_every_s: float = 10.0
     stop_timeout_s: float = 10.0
     device: str | None = None
-    show_every: int = 5
-    guard_every: int = 25
-    guard_margin: float = 0.15
     holdout_every: int = 8
     min_change: float = 0.5
-    seed: int = 0
-
-
-def trainer_config(cfg: RigConfig):
-    """The learner's TrainConfig from the rig file's ``finetune`` section."""
-    from online.multiscopic import LossConfig
-    from online.trainer import TrainConfig
-
-    f = cfg.finetune
-    w = f.loss_weights
-    return TrainConfig(
-        preset=f.preset, lr=f.lr, batch=f.batch, crop=tuple(f.crop),
-        freeze_bn=True,  # fine-tuning: one scene's small batches must not re-estimate BN stats
-        loss=LossConfig(mode=f.loss_mode, w_photo=w.photo, w_unc=w.unc, w_mutual=w.mutual,
-                        w_smooth=w.smooth),
-    )
-
-
-def make_rectifier(cfg: RigConfig, source: RigSource):
-    """The rectify stage for a raw source: None for an ideal source; a calibration is required
-    otherwise (the network needs rectified views)."""
-    if source.rectified:
-        return None
-    if not cfg.calibration:
-        raise ConfigError(
-            f"rig {cfg.name!r} ({cfg.kind}) gives raw frames and has no calibration: run "
-            "`rigd calibrate` and set `calibration: FILE` in the rig file"
-        )
-    from calibration.calibfile import load_for_rig
-    from calibration.rectify import Rectifier
-
-    return Rectifier(load_for_rig(cfg))  # also checks views, stops and raw sizes fit the rig
-
-
-class SceneDirSource(RigSource):
-    """Recorded scenes (``rigd capture`` folders) replayed as a source, cycling forever, paced
-    at ``fps`` so that PNG decoding does not eat the trainer's CPU."""
-
-    kind = "recorded"
-
-    def __init__(self, root: str | Path, fps: float = 5.0):
-        from capture.recorder import find_scenes
-
-        self.paths = find_scenes(root)
-        if not self.paths:
-            raise DataError(f"--data {str(root)!r}: no recorded scenes found; record some with "
-                            "`rigd capture --out DIR`")
-        self.fps = fps
-        self._i = 0
-        self._next = 0.0
-        self.read_errors = 0
-
-    def open(self) -> None:
-        self._next = time.monotonic()
-
-    def capture(self) -> Multiview:
-        from capture.recorder import read_scene
-
-        delay = self._next - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        self._next = max(self._next + 1.0 / self.fps, time.monotonic())
-        path = self.paths[self._i % len(self.paths)]
-        self._i += 1
-        mv = read_scene(path)
-        mv.seq = self._i - 1
-        mv.timestamps_ns = {v: time.monotonic_ns() for v in mv.images}  # replay time
-        return mv
-
-    def close(self) -> None:
-        pass
-
-    def stats(self) -> dict[str, float]:
-        return {"replayed": float(self._i), "scenes": float(len(self.paths))}
-
-    @property
-    def rectified(self) -> bool:
-        return True
-
-
-class PacedSource(RigSource):
-    """Wraps a source that returns at once (the sim) so it yields at most ``fps`` view sets
-    per second, like a real rig; otherwise rendering would spin a whole core."""
-
-    def __init__(self, inner: RigSource, fps: float):
-        self.inner = inner
-        self.fps = fps
-        self.kind = inner.kind
-        self._next = 0.0
-
-    def open(self) -> None:
-        self.inner.open()
-        self._next = time.monotonic()
-
-    def capture(self) -> Multiview:
-        delay = self._next - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        self._next = max(self._next + 1.0 / self.fps, time.monotonic())
-        return self.inner.capture()
-
-    def close(self) -> None:
-        self.inner.close()
-
-    def stats(self) -> dict[str, float]:
-        return self.inner.stats()
-
-    @property
-    def rectified(self) -> bool:
-        return self.inner.rectified
 
 
 class Daemon:
@@ -199,17 +91,16 @@ class Daemon:
             return self.source
         if self.opts.data_dir:
             return SceneDirSource(self.opts.data_dir)
-        src = make_source(self.cfg)
-        return PacedSource(src, self.cfg.sim.fps) if self.cfg.kind == "sim" else src
+        return make_source(self.cfg)
 
     def _first_scene(self, source: RigSource, rectifier) -> Multiview:
         """One scene, synchronously, to size the buffer (views, resolution, ground truth)."""
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + FIRST_SCENE_TIMEOUT_S
         while True:
             try:
                 mv = source.capture()
                 break
-            except Exception as e:
+            except DEVICE_FAULTS as e:  # anything else is not going to pass by retrying
                 if time.monotonic() > deadline:
                     raise
                 log.warning("first capture failed (%s); retrying", e)
@@ -231,11 +122,11 @@ class Daemon:
         from online.trainer import Trainer
 
         fc = self.cfg.finetune
-        torch.set_num_threads(fc.torch_threads)
+        torch.set_num_threads(fc.loop.torch_threads)
         source = self._build_source()
         source.open()
         self._opened = source
-        rectifier = None if self.opts.data_dir else make_rectifier(self.cfg, source)
+        rectifier = None if self.opts.data_dir else rectifier_for(self.cfg, source)
         first = self._first_scene(source, rectifier)
         if not first.rectified:
             where = f"--data {self.opts.data_dir}" if self.opts.data_dir else f"rig {self.cfg.name!r}"
@@ -253,23 +144,17 @@ class Daemon:
         log.info(self.buffer.describe())
         self.buffer.push(first)
 
-        tcfg = trainer_config(self.cfg)
+        tcfg = fc.train
         trainer = Trainer(tcfg, device=self.opts.device)
-        ckdir = Path(self.opts.checkpoint_dir or fc.checkpoint_dir)
-        self.started_from = resume(trainer, ckdir, self.opts.checkpoint, fc.preset)
+        ckdir = Path(self.opts.checkpoint_dir or fc.loop.checkpoint_dir)
+        self.started_from = resume(trainer, ckdir, self.opts.checkpoint, tcfg.preset)
         log.info(self.started_from)
 
         scfg = self.opts.stream
         scfg.views = tuple(first.views)
         scfg.max_disp = float(trainer.net.preset.max_disp)
         self.stream = RerunStream(scfg).start()
-        crop = (min(fc.crop[0], h), min(fc.crop[1], w))
-        lcfg = LoopConfig(
-            checkpoint_dir=str(ckdir), batch=fc.batch, crop=crop,
-            checkpoint_every=fc.checkpoint_every, show_every=self.opts.show_every,
-            guard_every=self.opts.guard_every, guard_margin=self.opts.guard_margin,
-            max_steps=self.opts.steps, torch_threads=fc.torch_threads, seed=self.opts.seed,
-        )
+        lcfg = replace(fc.loop, checkpoint_dir=str(ckdir), max_steps=self.opts.steps)
         device = trainer.device
 
         def reference():
@@ -312,6 +197,12 @@ class Daemon:
             now = time.monotonic()
             if self.loop.failed is not None:
                 self.stop_reason = "training failed"
+                break
+            if self.pipeline.failed is not None:
+                self.stop_reason = "capture failed"
+                break
+            if self.stream.failed is not None:
+                self.stop_reason = "streaming failed"
                 break
             if self.loop.done.is_set():
                 self.stop_reason = f"{self.opts.steps} steps done"
@@ -381,7 +272,8 @@ class Daemon:
         self.result["stop_reason"] = self.stop_reason
         self.result["started_from"] = self.started_from
         log.info("stopped in %.2f s", time.monotonic() - t0)
-        return 1 if self.loop.failed is not None or not ok else 0
+        failed = any(x.failed is not None for x in (self.loop, self.pipeline, self.stream))
+        return 1 if failed or not ok else 0
 
     # -- reporting -----------------------------------------------------------------------------
     def _counters(self) -> dict[str, float]:
@@ -430,29 +322,3 @@ def _hard_exit(bound: float) -> None:
     log.error("shutdown did not finish within %.1f s: exiting now", bound)
     logging.shutdown()
     os._exit(1)
-
-
-def format_summary(result: dict) -> str:
-    """The closing lines: steps, checkpoints, and how the disparity error moved (sim rig)."""
-    lines = [
-        f"fine-tuned {result.get('steps_run', 0)} step(s): step {result.get('start_step')} → "
-        f"{result.get('end_step')} ({result.get('skipped_steps', 0)} skipped, "
-        f"{result.get('rollbacks', 0)} rollback(s)); stopped: {result.get('stop_reason')}",
-        f"  {result.get('started_from', '')}",
-        f"  capture errors {int(result.get('capture_errors', 0))}, source reopens "
-        f"{int(result.get('source_reopens', 0))}, stream frames dropped "
-        f"{int(result.get('stream_dropped_queue', 0) + result.get('stream_dropped_offline', 0))}"
-        f" of {int(result.get('stream_submitted', 0))}",
-    ]
-    s, e = result.get("start"), result.get("end")
-    if s and e:
-        lines.append(
-            f"  disparity error on {result.get('eval_scenes')} fixed sim scene(s): "
-            f"EPE {s['epe']:.3f} → {e['epe']:.3f} px, Bad-2 {s['bad2']:.2f} → {e['bad2']:.2f} %"
-        )
-    elif s:
-        lines.append(f"  disparity error at start: EPE {s['epe']:.3f} px, Bad-2 {s['bad2']:.2f} % "
-                     "(not re-scored: the stop left no time)")
-    else:
-        lines.append("  no ground truth on this rig: disparity error not measured")
-    return "\n".join(lines)

@@ -1,6 +1,6 @@
 """``rigd train``: offline self-supervised training on recorded scenes.
 
-Single process by default; under ``torchrun --nproc_per_node N -m rig.cli train ...``
+Single process by default; under ``torchrun --nproc_per_node N -m rig.app.cli train ...``
 (WORLD_SIZE > 1) every rank trains on its DistributedSampler share through
 DistributedDataParallel and rank 0 prints and writes checkpoints.
 """
@@ -16,14 +16,14 @@ import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
 from online.checkpoint import load_checkpoint, save_checkpoint
-from online.commands import add_device_arg, apply_threads
 from online.data import SceneDataset, collate
 from online.multiscopic import MODES, LossConfig
 from online.network import PRESETS
 from online.trainer import TrainConfig, Trainer, init_distributed
+from rig.app.commands.args import add_device_arg, apply_threads
 from rig.errors import ConfigError, DataError
 
-log = logging.getLogger("rigd.train")
+log = logging.getLogger("rigd.app.commands.train")
 MAX_CONSECUTIVE_SKIPS = 50
 
 

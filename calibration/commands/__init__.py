@@ -1,1 +1,0 @@
-"""`rigd` subcommands of the calibration package (``calibrate``)."""

@@ -1,1 +1,0 @@
-"""Bring-up subcommands of the rigd CLI: ``rigd devices`` and ``rigd rail``."""

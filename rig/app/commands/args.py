@@ -1,0 +1,35 @@
+"""Command-line flags that several ``rigd`` commands share, declared once."""
+
+from __future__ import annotations
+
+import argparse
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def add_log_level_arg(p: argparse.ArgumentParser, default=argparse.SUPPRESS) -> None:
+    """``--log-level``: globally (default ``info``) and after any command (SUPPRESS, so that an
+    absent sub-option does not hide the global one)."""
+    p.add_argument("--log-level", choices=LOG_LEVELS, default=default,
+                   help="log verbosity (logs go to stderr, one line per event)")
+
+
+def add_rig_arg(p: argparse.ArgumentParser,
+                help: str = "rig YAML file (default: the built-in simulated rig)") -> None:
+    p.add_argument("--rig", help=help)
+
+
+def add_device_arg(p: argparse.ArgumentParser, threads: bool = True) -> None:
+    """``--device`` (torch device) and, unless ``threads`` is False, ``--threads``."""
+    p.add_argument("--device", default=None,
+                   help="torch device (default: cuda if available, else cpu)")
+    if threads:
+        p.add_argument("--threads", type=int, default=None,
+                       help="CPU threads for torch (default: torch's choice); 1 on a busy shared CPU")
+
+
+def apply_threads(args) -> None:
+    import torch
+
+    if getattr(args, "threads", None):
+        torch.set_num_threads(max(1, int(args.threads)))

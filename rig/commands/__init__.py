@@ -1,1 +1,0 @@
-"""`rigd` subcommands of the rig package (capture, finetune)."""
