@@ -41,7 +41,6 @@ from online.proxy import proxy_loss
 from online.warp import warp_to_center
 from rig.errors import ConfigError
 from rig.views import reference_first
-from rig.views import reference_first
 
 MODES = ("2-images", "3-no-cross", "cross", "cross+mutual", "full")
 
