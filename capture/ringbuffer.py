@@ -21,6 +21,7 @@ Policies:
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -44,6 +45,8 @@ class Batch:
     seqs: (B,) int64 capture sequence numbers (for logs and tests).
     origins: (B, 2) int64 top-left corner (y, x) of each crop in the full image.
     grab_ns: (B,) int64 latest ``time.monotonic_ns()`` grab time of each scene's views.
+    proxy, proxy_keep: (B, h, w) float32 reference px and bool, the per-scene labels of the
+        buffer's ``annotate`` hook (the online loop's multiscopic SGBM proxy), or None.
     """
 
     images: dict[str, np.ndarray]
@@ -53,6 +56,8 @@ class Batch:
     seqs: np.ndarray
     origins: np.ndarray
     grab_ns: np.ndarray | None = None
+    proxy: np.ndarray | None = None
+    proxy_keep: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -73,8 +78,11 @@ def scene_change(a: np.ndarray, b: np.ndarray) -> float:
 class _Slots:
     """Preallocated storage for ``n`` scenes (one ring: training or held-back)."""
 
-    def __init__(self, n: int, views: list[str], h: int, w: int, with_gt: bool):
+    def __init__(self, n: int, views: list[str], h: int, w: int, with_gt: bool,
+                 with_proxy: bool = False):
         self.images = np.zeros((n, len(views), h, w, 3), np.uint8)
+        self.proxy = np.zeros((n, h, w), np.float32) if with_proxy else None
+        self.keep = np.zeros((n, h, w), bool) if with_proxy else None
         self.scales = np.ones((n, len(views)), np.float32)
         self.gt = np.zeros((n, h, w), np.float32) if with_gt else None
         self.occ = np.zeros((n, len(views), h, w), bool) if with_gt else None
@@ -89,12 +97,16 @@ class _Slots:
     @property
     def nbytes(self) -> int:
         arrays = [self.images, self.scales, self.has_gt, self.seq, self.grab, self.focal, self.baseline]
-        arrays += [a for a in (self.gt, self.occ) if a is not None]
+        arrays += [a for a in (self.gt, self.occ, self.proxy, self.keep) if a is not None]
         return int(sum(a.nbytes for a in arrays))
 
-    def write(self, mv: Multiview, views: list[str]) -> bool:
-        """Copy ``mv`` into the next slot; True when it overwrote an older scene."""
+    def write(self, mv: Multiview, views: list[str],
+              labels: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
+        """Copy ``mv`` (and its ``labels``: proxy, keep) into the next slot; True when it
+        overwrote an older scene."""
         i = self.head
+        if self.proxy is not None and labels is not None:
+            self.proxy[i], self.keep[i] = labels
         for k, v in enumerate(views):
             self.images[i, k] = mv.images[v]
             self.scales[i, k] = mv.scale(v) if v != "center" else 1.0
@@ -125,6 +137,9 @@ class RingBuffer:
     height, width: rectified size (px); with_gt: also store ground truth (sim rig);
     min_change: near-duplicate threshold in grey levels (0 disables the test);
     holdout_every, holdout_capacity: every n-th accepted scene is held back (0 disables).
+    annotate: computes per-pixel labels of an accepted scene once, when it is stored —
+        ``annotate(mv) → (proxy (H, W) float32, keep (H, W) bool)`` (the online loop passes the
+        multiscopic SGBM proxy, online/proxy.py) — so training steps never recompute them.
     """
 
     def __init__(
@@ -138,6 +153,7 @@ class RingBuffer:
         min_change: float = 0.5,
         holdout_every: int = 0,
         holdout_capacity: int = 4,
+        annotate: Callable[[Multiview], tuple[np.ndarray, np.ndarray]] | None = None,
     ):
         views = rig_order(list(views))
         if capacity < 1:
@@ -149,9 +165,11 @@ class RingBuffer:
         self.capacity = int(capacity)
         self.min_change = float(min_change)
         self.holdout_every = int(holdout_every)
-        self._train = _Slots(capacity, views, self.height, self.width, with_gt)
+        self.annotate = annotate
+        with_proxy = annotate is not None
+        self._train = _Slots(capacity, views, self.height, self.width, with_gt, with_proxy)
         self._hold = (
-            _Slots(holdout_capacity, views, self.height, self.width, with_gt)
+            _Slots(holdout_capacity, views, self.height, self.width, with_gt, with_proxy)
             if holdout_every > 0
             else None
         )
@@ -207,22 +225,23 @@ class RingBuffer:
             )
         thumb = thumbnail(mv.images["center"])
         with self._lock:
+            similar = (self.min_change > 0 and self._last_thumb is not None
+                       and scene_change(thumb, self._last_thumb) < self.min_change)
+        # labels outside the lock (SGBM takes tens of ms): readers keep sampling meanwhile
+        labels = self.annotate(mv) if self.annotate is not None and not similar else None
+        with self._lock:
             self.offered += 1
-            if (
-                self.min_change > 0
-                and self._last_thumb is not None
-                and scene_change(thumb, self._last_thumb) < self.min_change
-            ):
+            if similar:
                 self.skipped_similar += 1
                 return False
             self._last_thumb = thumb
             self.accepted += 1
             self.version += 1
             if self._hold is not None and self.accepted % self.holdout_every == 0:
-                self._hold.write(mv, self.views)
+                self._hold.write(mv, self.views, labels)
                 self.held_back += 1
             else:
-                if self._train.write(mv, self.views):
+                if self._train.write(mv, self.views, labels):
                     self.overwritten += 1
                 self._not_empty.notify_all()
             return True
@@ -304,6 +323,10 @@ class RingBuffer:
                     occ[v][b] = ring.occ[i, k, y : y + ch, x : x + cw]
             if gt is not None and ring.has_gt[i]:
                 gt[b] = ring.gt[i, y : y + ch, x : x + cw]
+        proxy = keep = None
+        if ring.proxy is not None:
+            proxy = np.stack([ring.proxy[i, y:y + ch, x:x + cw] for i, y, x in zip(idx, ys, xs, strict=True)])
+            keep = np.stack([ring.keep[i, y:y + ch, x:x + cw] for i, y, x in zip(idx, ys, xs, strict=True)])
         return Batch(
             images=images,
             scales=scales,
@@ -312,6 +335,8 @@ class RingBuffer:
             seqs=ring.seq[idx].copy(),
             origins=np.stack([np.asarray(ys), np.asarray(xs)], axis=1).astype(np.int64),
             grab_ns=ring.grab[idx].copy(),
+            proxy=proxy,
+            proxy_keep=keep,
         )
 
     def stats(self) -> dict[str, float]:

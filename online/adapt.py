@@ -93,18 +93,18 @@ def sample_batch(scenes: list[ProxiedScene], batch: int, crop: tuple[int, int],
 
 
 @torch.no_grad()
-def heldback_photometric(trainer, scenes: list[ProxiedScene]) -> float:
-    """Mean full-resolution photometric term (the paper's L_P, cross warps) of whole scenes
-    with the current weights (eval mode)."""
+def photometric_of(trainer, batches: list[dict]) -> float:
+    """Mean full-resolution photometric term (the paper's L_P, cross warps) of trainer
+    batches ({"images": {view: (B, 3, H, W)}, "scales": {view: (B,)}}) with the current
+    weights, in eval mode: the held-back measure of adaptation."""
     net = trainer.net
     was_training = net.training
     net.eval()
     cfg = LossConfig(mode=trainer.cfg.loss.mode, pyramid=(1,), full_res_from_step=None)
     vals = []
-    for s in scenes:
-        images = {v: _tensor(im).float().div(255.0)[None].to(trainer.device)
-                  for v, im in s.images.items()}
-        scales = {v: torch.tensor([sc]) for v, sc in s.scales.items() if v != "center"}
+    for b in batches:
+        images = {v: t.to(trainer.device).float() for v, t in b["images"].items()}
+        scales = {v: torch.as_tensor(t).float() for v, t in b.get("scales", {}).items()}
         with trainer._autocast():
             out = match_many(net, images["center"],
                              {v: t for v, t in images.items() if v != "center"})
@@ -112,6 +112,17 @@ def heldback_photometric(trainer, scenes: list[ProxiedScene]) -> float:
         vals.append(float(multiscopic_loss(images, out, scales, cfg)["photo"]))
     net.train(was_training)
     return float(np.mean(vals))
+
+
+def scene_batch(s: ProxiedScene) -> dict:
+    """A one-scene trainer batch of the whole images (no proxy)."""
+    return {"images": {v: _tensor(im).float().div(255.0)[None] for v, im in s.images.items()},
+            "scales": {v: torch.tensor([sc]) for v, sc in s.scales.items() if v != "center"}}
+
+
+def heldback_photometric(trainer, scenes: list[ProxiedScene]) -> float:
+    """:func:`photometric_of` whole ``scenes``."""
+    return photometric_of(trainer, [scene_batch(s) for s in scenes])
 
 
 @dataclass(frozen=True)

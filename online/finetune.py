@@ -77,6 +77,9 @@ class LoopConfig:
     n_eval_scenes: int = setting(4, NON_NEGATIVE)
     torch_threads: int = setting(1, POSITIVE)
     seed: int = 0
+    # at the end, keep the start weights when the run made the held-back photometric loss
+    # worse (set for `rigd finetune --data`: a deployment set adapted offline)
+    rollback_at_end: bool = False
 
 
 @dataclass
@@ -108,7 +111,11 @@ def to_tensors(batch: Batch, device=None) -> dict:
         for v, a in batch.images.items()
     }
     scales = {v: torch.from_numpy(s).to(device).float() for v, s in batch.scales.items()}
-    return {"images": images, "scales": scales}
+    out = {"images": images, "scales": scales}
+    if batch.proxy is not None:
+        out["proxy"] = torch.from_numpy(np.ascontiguousarray(batch.proxy))[:, None].to(device)
+        out["proxy_keep"] = torch.from_numpy(np.ascontiguousarray(batch.proxy_keep))[:, None].to(device)
+    return out
 
 
 def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
@@ -125,6 +132,8 @@ def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
         seqs=batch.seqs,
         origins=batch.origins + np.array([y, x]),
         grab_ns=batch.grab_ns,
+        proxy=None if batch.proxy is None else batch.proxy[sl],
+        proxy_keep=None if batch.proxy_keep is None else batch.proxy_keep[sl],
     )
 
 
@@ -252,6 +261,10 @@ class FinetuneLoop:
         self.end_metrics: dict[str, float] | None = None
         self.eval_time_s = 0.0  # how long scoring the fixed evaluation set took at the start
         self.start_step = trainer.step_count
+        self._start_state = copy.deepcopy(self._good_state)
+        self.heldback: dict | None = None  # the held-back scenes' trainer batch
+        self.heldback_loss: dict[str, float] = {}
+        self.rolled_back_at_end = False
         tc = trainer.cfg  # the trainer owns batch and crop; the crop is cut to the buffer's size
         self.batch = tc.batch
         self.crop = (min(tc.crop[0], buffer.height), min(tc.crop[1], buffer.width))
@@ -384,6 +397,15 @@ class FinetuneLoop:
                and time.monotonic() < deadline and not self._stop.is_set()):
             pass
         scenes = self.buffer.recent(self.cfg.n_eval_scenes)
+        hold = self.buffer.holdout() or scenes
+        if hold is not None:
+            from online.adapt import photometric_of
+
+            self.heldback = to_tensors(hold, self.device)
+            with self._lock:
+                self.heldback_loss["before"] = photometric_of(self.trainer, [self.heldback])
+            log.info("held-back photometric loss at start: %.4f on %d scene(s)",
+                     self.heldback_loss["before"], hold.size)
         if scenes is None or scenes.gt_disparity is None:
             return
         self.eval_set = scenes
@@ -400,7 +422,23 @@ class FinetuneLoop:
         return score(pred, batch)
 
     def finish_summary(self) -> dict[str, object]:
-        """Score the fixed evaluation set again and return the start/end summary."""
+        """Score the held-back scenes (rolling back to the start weights when the run made
+        them worse and ``rollback_at_end`` is set) and the fixed evaluation set again; return
+        the start/end summary."""
+        if self.heldback is not None and "before" in self.heldback_loss and self.stats.steps_run:
+            from online.adapt import photometric_of
+
+            with self._lock:
+                after = photometric_of(self.trainer, [self.heldback])
+            self.heldback_loss["after"] = after
+            if self.cfg.rollback_at_end and after > self.heldback_loss["before"]:
+                with self._lock:
+                    self.trainer.load_state_dict(copy.deepcopy(self._start_state))
+                self.rolled_back_at_end = True
+                log.warning("held-back photometric loss rose %.4f → %.4f: rolled back to the "
+                            "start weights (step %d)", self.heldback_loss["before"], after,
+                            self.start_step)
+                self.checkpoint("rolled back: the run made the held-back loss worse")
         if self.eval_set is not None and self.start_metrics is not None:
             self.end_metrics = self.evaluate(self.eval_set)
         return self.summary()
@@ -420,6 +458,8 @@ class FinetuneLoop:
             "eval_scenes": 0 if self.eval_set is None else self.eval_set.size,
             "last_loss": st.last_loss,
             "live": [list(r) for r in st.live_history],
+            "heldback_loss": dict(self.heldback_loss),
+            "rolled_back_at_end": self.rolled_back_at_end,
         }
 
     def _emit_scalars(self, step: int, losses: dict[str, float]) -> None:

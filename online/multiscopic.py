@@ -79,8 +79,10 @@ class LossConfig:
     # pixel "confident" after a few hundred steps, the gate reduced to plain |D_a − D_b|).
     t_sigma_percentile: float | None = 70.0
     # Multiscopic proxy distillation (online/proxy.py): weight of the robust L1 to the
-    # cross-checked SGBM labels, at full resolution. 0 = the paper's loss exactly.
-    w_proxy: float = 0.0
+    # cross-checked SGBM labels, at full resolution, wherever a batch carries them (the ring
+    # buffer and `rigd train` compute them once per scene). 0 = the paper's loss exactly.
+    # 0.2: the default weights were trained with it (benchmarks/train_default.py).
+    w_proxy: float = 0.2
 
     def levels(self, step: int | None) -> tuple[int, ...]:
         """The pyramid levels at optimizer step ``step`` (None: the configured pyramid)."""

@@ -19,7 +19,7 @@ Images: (H, W, 3) uint8 RGB. Maps: (H, W) float32 px of the reference baseline; 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -59,11 +59,16 @@ def sgbm_left(center: np.ndarray, left: np.ndarray, max_disp: int, block: int = 
 def multiscopic_proxy(images: dict[str, np.ndarray], scales: dict[str, float],
                       cfg: ProxyConfig = ProxyConfig()) -> tuple[np.ndarray, np.ndarray]:
     """(proxy (H, W) float32 reference px, keep (H, W) bool) of the center view; see the
-    module docstring. With only one of left/right the proxy is that pair's LR-checked SGBM map
+    module docstring. The search range is capped at a quarter of the width (a multiple of 16,
+    at least 16) so that both pairs see the middle of a narrow image. With only one of left/right the proxy is that pair's LR-checked SGBM map
     (no cross-check is possible). images: view → (H, W, 3) uint8; scales: view → s_k."""
     if "center" not in images:
         raise ValueError(f"images: expected a 'center' view, got {sorted(images)}")
     center = images["center"]
+    # SGBM leaves its first numDisparities columns blank (and the mirrored pair its last):
+    # on a narrow image a wide range would leave no column that both pairs see
+    w = center.shape[1]
+    cfg = replace(cfg, max_disp=max(16, min(cfg.max_disp, (w // 4) // 16 * 16)))
     maps = []
     if "right" in images:
         s = float(scales.get("right", 1.0))

@@ -165,3 +165,28 @@ def test_concurrent_writer_and_readers_never_see_torn_scenes():
     for t in threads:
         t.join()
     assert not bad
+
+
+def test_annotate_labels_each_stored_scene_once_and_crops_them_with_the_views():
+    calls = []
+
+    def annotate(mv):
+        calls.append(mv.seq)
+        h, w = mv.size
+        proxy = np.arange(h * w, dtype=np.float32).reshape(h, w) + 1000 * mv.seq
+        return proxy, proxy % 2 == 0
+
+    rb = RingBuffer(4, ["left", "center", "right"], 24, 32, annotate=annotate)
+    a, b = make_multiview(seed=1, seq=0), make_multiview(seed=2, seq=1)
+    assert rb.push(a) and rb.push(b)
+    assert not rb.push(make_multiview(seed=2, seq=2))  # a near-duplicate: not labelled
+    assert calls == [0, 1]
+    batch = rb.sample(6, (8, 12), np.random.default_rng(0))
+    for i in range(batch.size):
+        y, x = batch.origins[i]
+        want = np.arange(24 * 32, dtype=np.float32).reshape(24, 32)[y:y + 8, x:x + 12]
+        np.testing.assert_array_equal(batch.proxy[i], want + 1000 * batch.seqs[i])
+        np.testing.assert_array_equal(batch.proxy_keep[i], batch.proxy[i] % 2 == 0)
+    plain = RingBuffer(4, ["left", "center", "right"], 24, 32)
+    plain.push(a)
+    assert plain.sample(1, (8, 8), np.random.default_rng(0)).proxy is None
