@@ -231,7 +231,12 @@ def read_scene(path: str | Path) -> Multiview:
         raise DataError(
             f"scene {str(path)!r} has format version {meta.get('format_version')}, this rigd reads ≤ {FORMAT_VERSION}; upgrade rigd"
         )
-    views = rig_order(meta["views"])
+    _check_meta(meta, meta_path)
+    try:
+        views = rig_order(meta["views"])
+    except (ValueError, TypeError) as e:
+        raise DataError(f"scene metadata {str(meta_path)!r}: expected rigd view names, found "
+                        f"{meta['views']!r} ({e}); the scene is not rigd's") from None
     images = {v: _read_rgb(path / f"{v}.png") for v in views}
     gt = None
     if meta.get("has_gt") and (path / GT_NAME).is_file():
@@ -257,6 +262,26 @@ def read_scene(path: str | Path) -> Multiview:
         wall_time=float(meta.get("wall_time", 0.0)),
         extra={**meta.get("extra", {}), "path": str(path)},
     )
+
+
+def _check_meta(meta, meta_path: Path) -> None:
+    """A meta.json that rigd did not write (another tool's, hand-edited) → one DataError, not a
+    KeyError deep in the reader."""
+    if not isinstance(meta, dict):
+        raise DataError(f"scene metadata {str(meta_path)!r}: expected a JSON object written by "
+                        f"`rigd capture`, found a {type(meta).__name__}; the folder is not a rigd scene")
+    missing = [k for k in ("views", "positions_m") if k not in meta]
+    if missing:
+        raise DataError(f"scene metadata {str(meta_path)!r}: expected rigd's keys, found no "
+                        f"{' or '.join(missing)}; the folder is not a rigd scene (another tool's "
+                        "meta.json?): move it out of the data folder")
+    if not isinstance(meta["views"], list) or not isinstance(meta["positions_m"], dict):
+        raise DataError(f"scene metadata {str(meta_path)!r}: expected a list of views and a mapping "
+                        "of positions; the folder is not a rigd scene")
+    unknown = [v for v in meta["views"] if v not in meta["positions_m"]]
+    if unknown:
+        raise DataError(f"scene metadata {str(meta_path)!r}: expected a position for every view, "
+                        f"found none for {unknown}; the scene is corrupt")
 
 
 def _read_paper_scene(path: Path) -> Multiview:

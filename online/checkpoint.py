@@ -8,6 +8,9 @@ can read it; a checkpoint is never trusted code):
 
 from __future__ import annotations
 
+import os
+import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -40,25 +43,117 @@ def save_checkpoint(path, trainer, extra: dict | None = None) -> None:
     atomic_write(path, lambda f: torch.save(payload, f))
 
 
+def _is_unsafe_refusal(e: BaseException) -> bool:
+    """torch's weights-only unpickler refusing a global (code, a foreign class): the file is
+    whole, it is just not a plain-data checkpoint."""
+    text = str(e)
+    return "GLOBAL" in text or "Unsupported global" in text
+
+
+ZIP_MAGIC = b"PK\x03\x04"  # torch.save's format since 1.6 (rigd writes nothing else)
+
+
 def read_checkpoint(path) -> dict:
-    """Load and validate a checkpoint dict (weights-only). Missing, truncated, corrupt or
-    foreign files raise DataError with a one-line message."""
+    """Load and validate a checkpoint dict (weights-only). Missing, truncated, corrupt, unsafe
+    or foreign files raise DataError with a one-line message; :class:`RefusedCheckpoint` (a
+    DataError) for a file that is whole but not a plain rigd checkpoint."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError(f"checkpoint {str(path)!r} is a folder, expected a checkpoint file (.pt); "
+                        "pass the file inside it, e.g. latest.pt or last.pt")
     if not path.is_file():
-        raise DataError(f"checkpoint {path}: expected a file, found nothing; pass an existing "
-                        f"checkpoint or train one with `rigd train`")
+        raise DataError(f"checkpoint {str(path)!r} not found; pass an existing checkpoint or "
+                        "train one with `rigd train`")
+    if path.stat().st_size == 0:
+        raise TruncatedCheckpoint(f"checkpoint {str(path)!r} is empty (a write was cut short?); "
+                                  "re-save it or pick another")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != ZIP_MAGIC:
+        raise RefusedCheckpoint(f"checkpoint {str(path)!r}: not a rigd checkpoint (not a PyTorch "
+                                "file at all); pass a file saved by rigd")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's own pickle-protocol notes: not the user's news
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many kinds for truncated/corrupt zips and pickles
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise DataError(f"checkpoint {path}: expected a rigd checkpoint, found an unreadable "
-                        f"(truncated or corrupt) file ({first[:120]}); re-save or pick another") from e
+        if _is_unsafe_refusal(e):
+            raise RefusedCheckpoint(
+                f"checkpoint {str(path)!r}: not a rigd checkpoint — refused unsafe content (it "
+                "holds code or objects, not just tensors; rigd never runs a checkpoint's code); "
+                "pass a file saved by rigd") from e
+        first = _first_words(e)
+        raise TruncatedCheckpoint(
+            f"checkpoint {str(path)!r}: unreadable, truncated or corrupt ({first}); re-save it "
+            "or pick another") from e
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise DataError(f"checkpoint {path}: expected format {FORMAT!r}, found "
-                        f"{type(payload).__name__} without it; pass a file saved by rigd")
+        raise RefusedCheckpoint(f"checkpoint {str(path)!r}: not a rigd checkpoint (a "
+                                f"{type(payload).__name__} without format {FORMAT!r}); pass a file "
+                                "saved by rigd")
     if payload.get("version") != VERSION:
-        raise DataError(f"checkpoint {path}: expected version {VERSION}, found "
-                        f"{payload.get('version')!r}; re-train or convert it")
+        raise RefusedCheckpoint(f"checkpoint {str(path)!r}: expected version {VERSION}, found "
+                                f"{payload.get('version')!r}; re-train or convert it")
+    return payload
+
+
+class RefusedCheckpoint(DataError):
+    """A whole file that is not a plain rigd checkpoint (unsafe pickle, foreign dict, version)."""
+
+
+class TruncatedCheckpoint(DataError):
+    """A file that cannot be read to its end (cut short, corrupt, empty)."""
+
+
+def _first_words(e: BaseException, limit: int = 100) -> str:
+    """The first line of an exception's text, cut at a word boundary."""
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    if len(text) <= limit:
+        return text
+    return text[:limit].rsplit(" ", 1)[0] + " …"
+
+
+def move_aside(path) -> Path:
+    """Rename a refused checkpoint to ``<name>.refused-<timestamp>`` (never overwrite it: it may
+    be someone's work, or evidence); returns the new path."""
+    path = Path(path)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    dest = path.with_name(f"{path.name}.refused-{stamp}")
+    n = 1
+    while dest.exists():
+        dest = path.with_name(f"{path.name}.refused-{stamp}-{n}")
+        n += 1
+    os.rename(path, dest)
+    return dest
+
+
+def set_aside_unusable(folder, names, preset: str) -> list[str]:
+    """Before a run resumes from ``folder``: every checkpoint of ``names`` there that cannot be
+    used (refused, truncated, another preset) is renamed ``<name>.refused-<timestamp>``, so that
+    this run's first save does not overwrite it. Returns one warning line per file moved."""
+    notes = []
+    for name in names:
+        p = Path(folder) / name
+        if not p.is_file():
+            continue
+        try:
+            _check_preset(p, read_checkpoint(p), get_preset(preset))
+        except DataError as e:
+            dest = move_aside(p)
+            notes.append(f"{e} — moved aside to {dest.name}, not overwritten")
+    return notes
+
+
+def load_weights(path, trainer) -> dict:
+    """Only the network weights of ``path`` into ``trainer`` (optimizer and step start fresh):
+    ``rigd train --init``. Another preset → DataError. Returns the checkpoint dict."""
+    payload = read_checkpoint(path)
+    _check_preset(path, payload, trainer.net.preset)
+    try:
+        trainer.net.load_state_dict(payload["trainer"]["model"])
+    except (RuntimeError, KeyError, TypeError) as e:
+        raise DataError(f"checkpoint {str(path)!r}: expected weights for preset "
+                        f"{trainer.net.preset.name!r}, found mismatching tensors "
+                        f"({_first_words(e)})") from e
     return payload
 
 
@@ -92,7 +187,7 @@ def load_checkpoint(path, trainer=None, preset: str | NetPreset | None = None) -
         except (RuntimeError, KeyError, ValueError) as e:
             raise DataError(f"checkpoint {path}: expected weights for preset "
                             f"{trainer.net.preset.name!r}, found mismatching tensors "
-                            f"({str(e).splitlines()[0][:120]})") from e
+                            f"({_first_words(e)})") from e
     return payload
 
 
@@ -108,7 +203,7 @@ def load_network(path, device: torch.device | str | None = None,
         net.load_state_dict(payload["trainer"]["model"])
     except (RuntimeError, KeyError) as e:
         raise DataError(f"checkpoint {path}: expected weights of preset {p.name!r}, found "
-                        f"mismatching tensors ({str(e).splitlines()[0][:120]})") from e
+                        f"mismatching tensors ({_first_words(e)})") from e
     if device is not None:
         net = net.to(device)
     return net.eval()
@@ -125,5 +220,6 @@ def resolve_checkpoint(path=None, default: Path | None = None) -> Path:
                     f"`rigd train --data DIR --out runs/train` and pass --checkpoint runs/train/last.pt")
 
 
-__all__ = ["save_checkpoint", "load_checkpoint", "load_network", "read_checkpoint", "resolve_checkpoint",
+__all__ = ["save_checkpoint", "load_checkpoint", "load_weights", "move_aside", "RefusedCheckpoint",
+           "TruncatedCheckpoint", "load_network", "read_checkpoint", "resolve_checkpoint",
            "DEFAULT_WEIGHTS", "PRESETS"]

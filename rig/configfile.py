@@ -119,6 +119,14 @@ def _convert(tp: Any, value: Any, path: str, base: Any = None) -> Any:
     raise TypeError(f"unsupported config type {tp!r} at {path}")  # programming error
 
 
+def _base_type(tp: Any) -> Any:
+    """``int`` for ``int`` and ``int | None``; the type itself otherwise."""
+    if get_origin(tp) in (Union, types.UnionType):
+        inner = [a for a in get_args(tp) if a is not type(None)]
+        return inner[0] if len(inner) == 1 else tp
+    return tp
+
+
 def file_keys(cls: type) -> dict[str, dataclasses.Field]:
     """The fields of ``cls`` that a file may set (all but ``derived`` ones)."""
     return {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("derived")}
@@ -152,11 +160,13 @@ def build(cls: type, data: Any, path: str = "", *, base: Any = None) -> Any:
         if name not in data:
             continue
         check = f.metadata.get("check")
+        if check is not None and _base_type(hints[name]) is int:
+            check = (check[0], check[1].replace("number", "integer"))  # "a positive integer"
         try:
             value = _convert(hints[name], sub, f"{prefix}{name}", getattr(base, name))
         except ConfigError:
-            if check is None or isinstance(sub, dict):
-                raise
+            if check is None or isinstance(sub, (dict, list, tuple)):
+                raise  # a section or a list: the inner message names the bad key or entry
             # A wrong type where a range is also known: say the whole expectation at once.
             raise ConfigError(f"{prefix}{name}: expected {check[1]}, got {_describe(sub)}") from None
         if check is not None and value is not None and not check[0](value):

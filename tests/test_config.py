@@ -141,7 +141,7 @@ def test_finetune_composes_train_loss_loop():
     # the owners' own checks, under the key path
     assert _err({"finetune": {"train": {"lr": -1.0}}}).startswith("finetune.train:")
     assert _err({"finetune": {"loss": {"mode": "ful"}}}).startswith("finetune.loss:")
-    assert "finetune.loop.checkpoint_every: expected a positive number" in _err(
+    assert "finetune.loop.checkpoint_every: expected a positive integer" in _err(
         {"finetune": {"loop": {"checkpoint_every": 0}}})
     # one place for each value: the loss is finetune.loss, the working size is rectify's
     assert "finetune.train.loss: unknown key here: set finetune.loss" == _err(

@@ -111,7 +111,7 @@ def test_infer_without_weights_says_how_to_get_them(tmp_path, monkeypatch, capsy
     assert "no --checkpoint given" in err and "rigd train" in err and err.count("\n") == 1
     assert main(["infer", "--checkpoint", "x.pt", str(tmp_path / "missing.png"), str(img),
                  "-o", str(tmp_path / "o")]) == 2
-    assert "missing.png: expected a PNG/JPEG file, found missing" in capsys.readouterr().err
+    assert "missing.png' not found; expected a PNG or JPEG file" in capsys.readouterr().err
 
 
 def test_sgbm_recovers_a_known_shift_and_fills_holes():

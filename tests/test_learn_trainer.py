@@ -138,11 +138,13 @@ def test_bad_checkpoints_raise_one_line_data_errors(tmp_path):
     with pytest.raises(DataError, match="truncated or corrupt") as e:
         load_checkpoint(trunc, _trainer())
     assert "\n" not in str(e.value)
-    with pytest.raises(DataError, match="found nothing"):
+    with pytest.raises(DataError, match="not found"):
         load_checkpoint(tmp_path / "missing.pt")
+    with pytest.raises(DataError, match="is a folder"):
+        load_checkpoint(tmp_path)
     other = tmp_path / "other.pt"
     torch.save({"state_dict": {}}, other)
-    with pytest.raises(DataError, match="expected format"):
+    with pytest.raises(DataError, match="not a rigd checkpoint"):
         load_checkpoint(other)
     with pytest.raises(DataError, match="expected network preset 'paper', found 'small'"):
         load_checkpoint(path, preset="paper")

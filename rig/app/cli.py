@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from rig import __version__
@@ -80,8 +81,26 @@ def setup_logging(level: str) -> None:
     logging.basicConfig(level=getattr(logging, level.upper()), handlers=[handler], force=True)
 
 
+def one_line(e: BaseException) -> str:
+    """A project error as one line. An error re-raised from a DataLoader worker carries the
+    worker's traceback in its message ("Caught DataError in DataLoader worker process 0.
+    Original Traceback …"): its last line is the original message."""
+    text = str(e).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if len(lines) <= 1:
+        return text
+    if "Original Traceback" in text:
+        last = lines[-1]
+        return last.split(": ", 1)[1] if last.startswith(type(e).__name__ + ":") or \
+            last.startswith("rig.errors.") else last
+    return " ".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    # OpenCV's own "[ WARN:0@…] findDecoder …" lines would come before rigd's one-line message;
+    # its errors still show. Set before any command imports cv2 (an explicit setting wins).
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     if argv == ["--version"]:  # answered without importing any command
         print(f"rigd {__version__}")
         return 0
@@ -94,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except RigdError as e:
-        print(f"rigd {args.command}: error: {e}", file=sys.stderr)
+        print(f"rigd {args.command}: error: {one_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"rigd {args.command}: interrupted", file=sys.stderr)

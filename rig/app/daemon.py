@@ -29,7 +29,8 @@ from capture.pipeline import Pipeline, resize_multiview
 from capture.ringbuffer import RingBuffer
 from capture.scene_source import SceneDirSource
 from capture.source import RigSource
-from online.finetune import FinetuneLoop, resume
+from online.checkpoint import set_aside_unusable
+from online.finetune import LAST_GOOD, LATEST, FinetuneLoop, resume
 from online.stream import RerunStream, StreamConfig, StreamFrame
 from rig.app.config import RigConfig
 from rig.app.sdnotify import Notifier
@@ -147,6 +148,8 @@ class Daemon:
         tcfg = fc.train
         trainer = Trainer(tcfg, device=self.opts.device)
         ckdir = Path(self.opts.checkpoint_dir or fc.loop.checkpoint_dir)
+        for note in set_aside_unusable(ckdir, (LATEST, LAST_GOOD), tcfg.preset):
+            log.warning(note)
         self.started_from = resume(trainer, ckdir, self.opts.checkpoint, tcfg.preset)
         log.info(self.started_from)
 

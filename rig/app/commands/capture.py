@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 import time
+from pathlib import Path
 
 from rig.app.commands.args import add_rig_arg
 from rig.errors import ConfigError
@@ -43,23 +44,42 @@ def run(args: argparse.Namespace) -> int:
     """Capture through the daemon's pipeline: source → rectify → recorder, one thread each, so
     a slow disk drops (and counts) scenes instead of stalling the cameras. Tells systemd
     READY=1 / STATUS= / WATCHDOG=1 / STOPPING=1 when run as a Type=notify service."""
-    import threading
-
-    from capture.factory import make_source
-    from capture.pipeline import Pipeline
     from capture.recorder import SceneWriter
     from rig.app.config import load_rig
-    from rig.app.sdnotify import Notifier
-    from rig.app.signals import GracefulStop
+    from rig.paths import check_output_dir
 
     if args.scenes is not None and args.scenes <= 0:
         raise ConfigError(f"--scenes: expected a positive number of scenes, got {args.scenes}")
     if args.duration is not None and args.duration <= 0:
         raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
     cfg = load_rig(args.rig)
+    check_output_dir(args.out, "--out")
+    created = not Path(args.out).exists()
     if args.rig is None:
         log.info("no --rig given: using the built-in simulated rig")
     writer = SceneWriter(args.out)
+    try:
+        return _capture(args, cfg, writer)
+    finally:
+        if created and writer.written == 0:
+            _remove_if_empty(Path(args.out))  # a device error left no scene: leave no folder
+
+
+def _remove_if_empty(folder: Path) -> None:
+    try:
+        folder.rmdir()  # only succeeds when empty
+    except OSError:
+        pass
+
+
+def _capture(args: argparse.Namespace, cfg, writer) -> int:
+    import threading
+
+    from capture.factory import make_source
+    from capture.pipeline import Pipeline
+    from rig.app.sdnotify import Notifier
+    from rig.app.signals import GracefulStop
+
     source = make_source(cfg)
     rectifier = _rectifier(cfg, source, args.raw)
     notifier = Notifier.from_env()

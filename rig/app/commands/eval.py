@@ -22,6 +22,7 @@ from online.sgbm import sgbm_disparity
 from online.trainer import resolve_device
 from rig.app.commands.args import add_device_arg, apply_threads
 from rig.errors import DataError
+from rig.paths import check_output_file
 from rig.views import reference_view
 
 
@@ -63,6 +64,8 @@ def format_table(rows: list[tuple[str, dict]], mean: dict) -> str:
 def run(args) -> int:
     apply_threads(args)
     method = "sgbm" if args.method == "sgbm" else "net"
+    if args.json:
+        check_output_file(args.json, "--json")  # before the evaluation, not after it
     ds = SceneDataset(args.data)
     net, ckpt, device = None, None, resolve_device(args.device)
     if method == "net":
@@ -101,7 +104,11 @@ def run(args) -> int:
     if args.json:
         out = {"method": method, "checkpoint": str(ckpt) if ckpt else None, "max_disp": max_disp,
                "scenes": [{"scene": n, **m} for n, m in rows], "mean": mean}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2, allow_nan=True))
+        try:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(out, indent=2, allow_nan=True))
+        except OSError as e:
+            raise DataError(f"--json {args.json!r}: cannot write it ({e.strerror or e}); the table "
+                            "above holds the results") from None
         print(f"wrote {args.json}")
     return 0

@@ -88,11 +88,13 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and args.duration <= 0:
         raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
     cfg = load_rig(args.rig)
+    stream = stream_config(args.rerun, cfg)
+    preflight(args, cfg, stream)
     if args.rig is None and args.live:
         log.info("no --rig given: using the built-in simulated rig")
     opts = DaemonOptions(
         checkpoint=args.checkpoint, checkpoint_dir=args.checkpoint_dir, steps=args.steps,
-        duration_s=args.duration, data_dir=args.data, record_dir=args.record, stream=stream_config(args.rerun, cfg),
+        duration_s=args.duration, data_dir=args.data, record_dir=args.record, stream=stream,
         device=args.device,
     )
     daemon = Daemon(cfg, opts)
@@ -103,6 +105,24 @@ def run(args: argparse.Namespace) -> int:
         with open(args.summary_json, "w", encoding="utf-8") as f:
             json.dump(daemon.result, f, indent=2, default=float)
     return status
+
+
+def preflight(args: argparse.Namespace, cfg, stream) -> None:
+    """Every path this run will write, checked before the rig, the network or a viewer starts."""
+    from rig.paths import check_input_file, check_output_dir, check_output_file
+
+    if args.checkpoint_dir:
+        check_output_dir(args.checkpoint_dir, "--checkpoint-dir")
+    else:
+        check_output_dir(cfg.finetune.loop.checkpoint_dir, "finetune.loop.checkpoint_dir")
+    if args.checkpoint:
+        check_input_file(args.checkpoint, "--checkpoint", "a checkpoint file saved by rigd")
+    if stream.sink == "save":
+        check_output_file(stream.path, "--rerun save" if args.rerun else "rerun.path")
+    if args.record:
+        check_output_dir(args.record, "--record")
+    if args.summary_json:
+        check_output_file(args.summary_json, "--summary-json")
 
 
 def format_summary(result: dict) -> str:

@@ -20,6 +20,10 @@ from online.network import LOG_SIGMA_LIMIT, match_many
 from online.trainer import resolve_device
 from rig.app.commands.args import add_device_arg, apply_threads
 from rig.errors import DataError
+from rig.paths import check_input_file, check_output_dir
+
+OUTPUT_NAMES = ("disparity.png", "disparity.npy", "disparity_color.png", "uncertainty.png",
+                "uncertainty.npy")
 
 
 def add_parser(subparsers) -> None:
@@ -38,10 +42,10 @@ def add_parser(subparsers) -> None:
 
 
 def read_rgb(path: str) -> np.ndarray:
+    check_input_file(path, "image", "a PNG or JPEG file")  # before OpenCV warns about it
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
-        what = "missing" if not Path(path).exists() else "not a readable image"
-        raise DataError(f"image {path}: expected a PNG/JPEG file, found {what}")
+        raise DataError(f"image {str(path)!r} cannot be decoded; expected a PNG or JPEG file")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
@@ -52,7 +56,25 @@ def colorize(disp: np.ndarray, max_disp: float) -> np.ndarray:
 
 
 def write_outputs(out: Path, disp: np.ndarray, log_sigma: np.ndarray, max_disp: float) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_outputs(out, disp, log_sigma, max_disp)
+    except (OSError, DataError) as e:
+        for name in OUTPUT_NAMES:  # nothing half-written left behind
+            (out / name).unlink(missing_ok=True)
+        if created:
+            try:
+                out.rmdir()
+            except OSError:
+                pass
+        if isinstance(e, DataError):
+            raise
+        raise DataError(f"-o {str(out)!r}: cannot write the outputs ({e.strerror or e}); choose a "
+                        "writable folder") from None
+
+
+def _write_outputs(out: Path, disp: np.ndarray, log_sigma: np.ndarray, max_disp: float) -> None:
     d16 = np.clip(np.round(disp * 256.0), 0, 65535).astype(np.uint16)
     for name, img in (("disparity.png", d16), ("disparity_color.png", colorize(disp, max_disp)),
                       ("uncertainty.png", ((log_sigma + LOG_SIGMA_LIMIT) / (2 * LOG_SIGMA_LIMIT)
@@ -65,6 +87,7 @@ def write_outputs(out: Path, disp: np.ndarray, log_sigma: np.ndarray, max_disp: 
 
 def run(args) -> int:
     apply_threads(args)
+    check_output_dir(args.out, "-o")  # before inference, not after it
     paths = {"center": args.center, "right": args.right}
     if args.left:
         paths["left"] = args.left

@@ -15,13 +15,20 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
-from online.checkpoint import load_checkpoint, save_checkpoint
+from online.checkpoint import (
+    DEFAULT_WEIGHTS,
+    load_checkpoint,
+    load_weights,
+    resolve_checkpoint,
+    save_checkpoint,
+)
 from online.data import SceneDataset, collate
 from online.multiscopic import MODES, LossConfig
 from online.network import PRESETS
 from online.trainer import TrainConfig, Trainer, init_distributed
 from rig.app.commands.args import add_device_arg, apply_threads
 from rig.errors import ConfigError, DataError
+from rig.paths import check_output_dir
 
 log = logging.getLogger("rigd.app.commands.train")
 MAX_CONSECUTIVE_SKIPS = 50
@@ -42,8 +49,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--mode", default="full", choices=MODES, help="loss ablation row")
     p.add_argument("--out", default="runs/train", help="folder for checkpoints (last.pt)")
-    p.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
-                   help="continue from CKPT (default OUT/last.pt): weights, optimizer, step")
+    start = p.add_mutually_exclusive_group()
+    start.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
+                       help="continue from CKPT (default OUT/last.pt): weights, optimizer, step")
+    start.add_argument("--init", nargs="?", const="", default=None, metavar="CKPT",
+                       help="start from CKPT's weights only (default: the shipped "
+                            "online/weights/<preset>.pt), fresh optimizer, step 0")
     p.add_argument("--checkpoint-every", type=int, default=200, metavar="STEPS")
     p.add_argument("--log-every", type=int, default=10, metavar="STEPS")
     p.add_argument("--workers", type=int, default=1, help="data loader processes")
@@ -67,6 +78,30 @@ def _progress(step: int, total: int, terms: dict, rate: float, eta_s: float) -> 
     return f"step {step}/{total}  {t}  {rate:.2f} samples/s  eta {m}m{s:02d}s"
 
 
+def _check_crop(ds: SceneDataset, crop: tuple[int, int]) -> None:
+    """Every scene at least as large as the crop, checked here (from meta.json, else the first
+    item) rather than as a traceback from a DataLoader worker."""
+    import json
+
+    ch, cw = crop
+    small = []
+    for p in ds.paths:
+        try:
+            h, w = json.loads((p / "meta.json").read_text())["size"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # the paper's layout, or a bad scene the reader reports itself
+        if h < ch or w < cw:
+            small.append((p, h, w))
+    if small:
+        p, h, w = small[0]
+        fit_h, fit_w = (min(s[k] for s in small) for k in (1, 2))
+        fit_h, fit_w = (x // 32 * 32 if x >= 32 else x for x in (fit_h, fit_w))
+        raise ConfigError(f"--crop {ch} {cw}: larger than {len(small)} of {len(ds)} scene(s) (e.g. "
+                          f"{p.name}: {h}×{w}); pass --crop H W no larger than the smallest scene, "
+                          f"e.g. --crop {min(fit_h, ch)} {min(fit_w, cw)}")
+    ds[0]  # the first scene in this process: a one-line DataError for any layout
+
+
 def run(args) -> int:
     apply_threads(args)
     if args.steps < 1 or args.batch < 1 or args.checkpoint_every < 1 or args.log_every < 1:
@@ -80,15 +115,27 @@ def run(args) -> int:
     cfg = TrainConfig(preset=args.preset, max_disp=args.max_disp, lr=args.lr, batch=args.batch,
                       crop=tuple(args.crop), loss=LossConfig(mode=args.mode),
                       amp=not args.no_amp, cpu_bf16=not args.no_amp)
-    ds = SceneDataset(args.data, crop=cfg.crop)
-    trainer = Trainer(cfg, device=device)
-    out = Path(args.out)
+    out = check_output_dir(args.out, "--out")  # before minutes of training, not after
     last = out / "last.pt"
+    ds = SceneDataset(args.data, crop=cfg.crop)
+    _check_crop(ds, cfg.crop)
+    trainer = Trainer(cfg, device=device)
     if args.resume is not None:
         path = Path(args.resume) if args.resume else last
         load_checkpoint(path, trainer)
+        if trainer.step_count >= args.steps:
+            raise ConfigError(f"--resume {path}: the checkpoint is at step {trainer.step_count}, at "
+                              f"or past --steps {args.steps} (the total, not more steps); pass "
+                              f"--steps > {trainer.step_count}, or --init {path} to start a new "
+                              "run from its weights")
         if rank == 0:
             print(f"resumed {path} at step {trainer.step_count}", flush=True)
+    elif args.init is not None:
+        path = resolve_checkpoint(args.init or None,
+                                  default=DEFAULT_WEIGHTS.with_name(f"{cfg.preset}.pt"))
+        load_weights(path, trainer)
+        if rank == 0:
+            print(f"initialised from the weights of {path} (optimizer and step fresh)", flush=True)
     loader, sampler = _loader(ds, cfg.batch, args.workers, args.seed, rank, world)
     if rank == 0:
         print(f"training {cfg.preset} (max disp {trainer.net.preset.max_disp}) on {len(ds)} scenes, "
