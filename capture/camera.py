@@ -3,7 +3,9 @@
 A camera runs its own reader thread that keeps draining the device and timestamps every grab
 (``time.monotonic_ns``); a consumer asks for a frame with :meth:`Camera.request` (non-blocking,
 returns a Future) or :meth:`Camera.read` (blocking). Only requested frames are decoded, so grabbing
-at the full frame rate stays cheap.
+at the full frame rate stays cheap. A request with ``encoded=True`` is answered with the
+compressed bytes as grabbed (MJPG), not decoded at all: the multi-eye rig checks a set's skew
+first and decodes only the sets a consumer takes (:mod:`capture.decode`).
 """
 
 from __future__ import annotations
@@ -42,23 +44,27 @@ class CameraConfig:
 
 @dataclass
 class Frame:
-    """One decoded frame.
+    """One grabbed frame: decoded, or still compressed.
 
-    image: (H, W, 3) uint8 RGB.
+    image: (H, W, 3) uint8 RGB; None while only the compressed bytes are held.
     timestamp_ns: ``time.monotonic_ns()`` (or the injected clock) right after the grab returned.
     index: running grab number of this camera (counts every grab, decoded or not).
+    data: the JPEG bytes as grabbed (uint8 buffer) for an ``encoded`` request answered from an
+        MJPG stream; None when the backend cannot hand them over (then ``image`` is set).
     """
 
-    image: np.ndarray
+    image: np.ndarray | None
     timestamp_ns: int
     index: int
+    data: np.ndarray | None = None
 
 
 @dataclass
 class CameraStats:
     """Counters of one camera since it was created (they survive reconnects).
 
-    grabbed: frames dequeued with grab(); decoded: frames handed to a consumer;
+    grabbed: frames dequeued with grab(); decoded: frames decoded by the reader thread
+    (compressed frames handed over undecoded are counted in ``handed_encoded``);
     dropped: grabbed frames nobody asked for (superseded before a consumer took them);
     read_failures: grab()/retrieve() calls that returned nothing; reconnects: successful reopens
     after a stall or unplug; connected: whether the device is open right now;
@@ -74,6 +80,7 @@ class CameraStats:
     last_grab_ns: int | None = None
     last_error: str = ""
     extra: dict = field(default_factory=dict)
+    handed_encoded: int = 0
 
     def as_dict(self) -> dict[str, float]:
         """Numeric counters for logs/viewer (``connected`` as 0/1)."""
@@ -84,6 +91,7 @@ class CameraStats:
             "read_failures": float(self.read_failures),
             "reconnects": float(self.reconnects),
             "connected": 1.0 if self.connected else 0.0,
+            "handed_encoded": float(self.handed_encoded),
         }
 
 
@@ -102,10 +110,13 @@ class Camera(abc.ABC):
         """Stop the reader thread and release the device. Safe to call twice."""
 
     @abc.abstractmethod
-    def request(self, not_before_ns: int | None = None, skip: int = 0) -> Future[Frame]:
+    def request(self, not_before_ns: int | None = None, skip: int = 0,
+                encoded: bool = False) -> Future[Frame]:
         """Ask for the first frame grabbed at or after ``not_before_ns`` (default: the next grab
         after this call), skipping ``skip`` such grabs first. Returns at once; the reader thread
-        decodes that frame and completes the Future (or fails it with DeviceError on close)."""
+        decodes that frame and completes the Future (or fails it with DeviceError on close).
+        ``encoded``: hand over the compressed bytes (``Frame.data``) instead of decoding, where
+        the stream is MJPG."""
 
     @abc.abstractmethod
     def grab_times(self) -> list[int]:

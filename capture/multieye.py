@@ -3,9 +3,15 @@
 Without a hardware trigger, cameras expose at their own phases. Every camera's reader thread
 stamps every grab, so the rig knows each camera's recent grab times and period; from them it
 predicts the upcoming grabs and picks, for each camera, the grab nearest a common target time
-(:func:`plan_set`), asks the readers to decode exactly those, and measures the actual spread of
-the timestamps. A set whose spread exceeds the bound (default half a frame period) is dropped
-and counted. Roles (left/center/right/top/bottom) are bound to stable camera identities —
+(:func:`plan_set`), asks the readers for exactly those, and measures the actual spread of the
+timestamps. A set whose spread exceeds the bound (default half a frame period) is dropped and
+counted.
+
+Two phases: :meth:`MultiEyeRig.grab_set` pairs and checks a set on the grab timestamps alone,
+holding each camera's JPEG bytes as grabbed (nothing is decoded, so a skewed set, or a set that
+a newer one replaces before a consumer takes it, costs no decode); :meth:`MultiEyeRig.decode_set`
+decodes a set that a consumer takes, the views in parallel and at the scale the output needs
+(:class:`capture.decode.Decoder`). :meth:`capture` does both. Roles (left/center/right/top/bottom) are bound to stable camera identities —
 ``/dev/v4l/by-id`` paths or USB serials — so they cannot swap after a reboot or re-plug.
 """
 
@@ -17,10 +23,12 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass
 
 import numpy as np
 
 from capture.camera import Camera, CameraConfig, Frame
+from capture.decode import Decoder
 from capture.multiview import Multiview
 from capture.source import RigSource, RigSpec
 from rig.errors import ConfigError, DeviceError
@@ -130,6 +138,24 @@ def _check_identities(cameras: dict[str, CameraConfig]) -> None:
             log.warning("cameras differ in %s (%s): the photometric loss needs equal settings", k, values)
 
 
+@dataclass
+class PendingSet:
+    """A synchronized set of grabs whose skew passed, not decoded yet (frames hold JPEG bytes
+    where the cameras are MJPG). ``seq``: the rig's set number."""
+
+    frames: dict[str, Frame]
+    seq: int
+
+    @property
+    def timestamps_ns(self) -> dict[str, int]:
+        return {v: f.timestamp_ns for v, f in self.frames.items()}
+
+    @property
+    def skew_ns(self) -> int:
+        ts = [f.timestamp_ns for f in self.frames.values()]
+        return max(ts) - min(ts)
+
+
 class MultiEyeRig(RigSource):
     """Synchronized capture from several cameras.
 
@@ -139,12 +165,14 @@ class MultiEyeRig(RigSource):
         max_skew_s: drop sets whose timestamps spread more than this (default: half the period
             of the slowest camera).
         timeout_s: how long one capture() may take before DeviceError (default max(2 s, 30 periods)).
+        decoder: decodes the JPEG bytes of taken sets (default: a pool of one thread per camera).
     """
 
     kind = "multi-eye"
 
     def __init__(self, cameras: dict[str, Camera], baseline_m: float,
-                 max_skew_s: float | None = None, timeout_s: float | None = None):
+                 max_skew_s: float | None = None, timeout_s: float | None = None,
+                 decoder: Decoder | None = None):
         if "center" not in cameras or len(cameras) < 2:
             raise ConfigError(f"cameras: a multi-eye rig needs center and a side camera, got {sorted(cameras)}")
         self.cameras = {v: cameras[v] for v in rig_order(cameras)}
@@ -154,6 +182,7 @@ class MultiEyeRig(RigSource):
         self.timeout_s = timeout_s if timeout_s is not None else max(2.0, 30 * slowest / 1e9)
         self.skew = SkewStats()
         self.seq = 0
+        self.decoder = decoder if decoder is not None else Decoder(len(self.cameras))
         self._open = False
 
     @classmethod
@@ -189,6 +218,7 @@ class MultiEyeRig(RigSource):
     def close(self) -> None:
         for cam in self.cameras.values():
             cam.close()
+        self.decoder.close()
         self._open = False
 
     def _wait_for_history(self, deadline: float) -> dict[str, list[int]]:
@@ -207,8 +237,9 @@ class MultiEyeRig(RigSource):
                 )
             time.sleep(0.005)
 
-    def capture_frames(self) -> dict[str, Frame]:
-        """One synchronized set of frames (role → Frame); DeviceError when none within timeout."""
+    def capture_frames(self, encoded: bool = False) -> dict[str, Frame]:
+        """One synchronized set of frames (role → Frame); DeviceError when none within timeout.
+        ``encoded``: the frames keep their JPEG bytes undecoded (MJPG cameras)."""
         if not self._open:
             self.open()
         deadline = time.monotonic() + self.timeout_s
@@ -222,7 +253,8 @@ class MultiEyeRig(RigSource):
             lead = max(periods.values()) // 4 + 2_000_000
             start = max(latest.values()) + lead
             _, not_before, _ = plan_set(latest, periods, start)
-            futures = {v: self.cameras[v].request(not_before_ns=not_before[v]) for v in self.cameras}
+            futures = {v: self.cameras[v].request(not_before_ns=not_before[v], encoded=encoded)
+                       for v in self.cameras}
             frames: dict[str, Frame] = {}
             for v, fut in futures.items():
                 remaining = max(0.0, deadline - time.monotonic()) + 3 * periods[v] / 1e9
@@ -254,25 +286,43 @@ class MultiEyeRig(RigSource):
                     "raise max_skew_s in the rig file"
                 )
 
-    def capture(self) -> Multiview:
-        frames = self.capture_frames()
-        mv = Multiview(
-            images={v: f.image for v, f in frames.items()},
-            timestamps_ns={v: f.timestamp_ns for v, f in frames.items()},
+    def grab_set(self) -> PendingSet:
+        """The next set within the skew bound, undecoded (phase one; see the module docstring)."""
+        frames = self.capture_frames(encoded=True)
+        pending = PendingSet(frames, self.seq)
+        self.seq += 1
+        return pending
+
+    def decode_set(self, grabbed: PendingSet | Multiview, scale: int = 1) -> Multiview:
+        """Phase two: decode a set's views in parallel at 1/``scale`` (frames a camera could not
+        hand over compressed are already decoded, at full size)."""
+        if isinstance(grabbed, Multiview):
+            return grabbed
+        frames = grabbed.frames
+        if not all(f.data is not None for f in frames.values()):
+            scale = 1  # one view came decoded at full size: decode the others at full size too
+        images = {v: f.image for v, f in frames.items() if f.data is None}
+        images.update(self.decoder.decode_many(
+            {v: f.data for v, f in frames.items() if f.data is not None}, scale))
+        return Multiview(
+            images={v: images[v] for v in frames},
+            timestamps_ns=grabbed.timestamps_ns,
             positions_m={v: NOMINAL_POSITION.get(v, 0.0) * self.baseline_m for v in frames},
             rig_kind=self.kind,
             rectified=False,
             camera_ids={v: c.identity for v, c in self.cameras.items()},
             camera_settings={v: c.settings for v, c in self.cameras.items()},
-            seq=self.seq,
-            extra={"skew_ms": (max(f.timestamp_ns for f in frames.values())
-                               - min(f.timestamp_ns for f in frames.values())) / 1e6},
+            seq=grabbed.seq,
+            extra={"skew_ms": grabbed.skew_ns / 1e6, "decode_scale": scale},
         )
-        self.seq += 1
-        return mv
+
+    def capture(self) -> Multiview:
+        return self.decode_set(self.grab_set())
 
     def stats(self) -> dict[str, float]:
         out = self.skew.as_dict()
+        out["decoded_views"] = float(self.decoder.decoded)
+        out["decoded_sets"] = float(self.decoder.decoded_sets)
         for v, cam in self.cameras.items():
             for k, value in cam.stats.as_dict().items():
                 out[f"{v}.{k}"] = value

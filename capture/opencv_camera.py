@@ -7,8 +7,12 @@ Sources (``CameraConfig.source``):
 - ``dir/%06d.png`` → image sequence (``cv2.CAP_IMAGES``); anything else → a video file.
 
 The reader thread grabs continuously (devices, paced recordings) or on demand (unpaced
-recordings), stamps every grab with the clock, and decodes (``retrieve``) only the grabs a
-consumer asked for, converting BGR→RGB once here. A stalled or vanished source is released and
+recordings), stamps every grab with the clock, and retrieves only the grabs a consumer asked for.
+An MJPG stream (a V4L2 device with fourcc MJPG, an MJPG recording) is opened in OpenCV's raw mode
+(``CAP_PROP_CONVERT_RGB = 0`` on V4L2, ``CAP_PROP_FORMAT = -1`` on FFmpeg), so that neither
+``grab`` nor ``retrieve`` decodes: a request with ``encoded=True`` gets the JPEG bytes as grabbed,
+any other request a frame decoded here straight to RGB (:func:`capture.decode.decode_jpeg`).
+Other streams are decoded by ``retrieve`` and converted BGR→RGB once here. A stalled or vanished source is released and
 reopened with bounded exponential backoff inside the thread; consumers see a timeout at worst.
 """
 
@@ -31,7 +35,8 @@ from typing import Any
 import cv2
 
 from capture.camera import Camera, CameraConfig, CameraStats, Frame
-from rig.errors import DeviceError
+from capture.decode import decode_jpeg, is_jpeg
+from rig.errors import DataError, DeviceError
 
 log = logging.getLogger("rigd.capture.opencv_camera")
 
@@ -154,6 +159,25 @@ class _Request:
     not_before_ns: int | None
     skip: int
     future: Future
+    encoded: bool = False
+
+
+MJPG_CODES = ("MJPG", "mjpg", "MJPE", "AVRn", "LJPG", "JPEG", "jpeg")
+
+
+def enable_raw_mode(cap: Any, kind: str) -> bool:
+    """Ask OpenCV to hand over the compressed buffers of ``cap`` undecoded; True when accepted.
+    V4L2 takes ``CAP_PROP_CONVERT_RGB = 0``, FFmpeg ``CAP_PROP_FORMAT = -1``."""
+    props = ((cv2.CAP_PROP_CONVERT_RGB, 0.0), (cv2.CAP_PROP_FORMAT, -1.0))
+    if kind != "device":
+        props = props[::-1]
+    for prop, value in props:
+        try:
+            if cap.set(prop, value):
+                return True
+        except cv2.error:
+            continue
+    return False
 
 
 class OpenCVCamera(Camera):
@@ -170,6 +194,8 @@ class OpenCVCamera(Camera):
         stall_periods, min_stall_s: no frame for max(min_stall_s, stall_periods × period) → the
             source counts as stalled and is reopened.
         backoff_s: (first, max) delay between reopen attempts; doubles per failure.
+        keep_compressed: open MJPG streams in raw mode (see the module docstring); False
+            decodes every retrieved frame in OpenCV, as a plain VideoCapture does.
     """
 
     def __init__(
@@ -185,6 +211,7 @@ class OpenCVCamera(Camera):
         min_stall_s: float = 0.5,
         backoff_s: tuple[float, float] = (0.05, 2.0),
         history: int = 64,
+        keep_compressed: bool = True,
     ):
         self.cfg = cfg
         self.name = name
@@ -209,6 +236,8 @@ class OpenCVCamera(Camera):
         self._index = 0
         self._frames_in_source = 0  # frame count of a recording (0 = unknown)
         self._grabs_since_open = 0
+        self._keep_compressed = keep_compressed
+        self.raw_mode = False  # the open stream hands over JPEG bytes (set at each connect)
 
     # ---- Camera interface ------------------------------------------------------------
     @property
@@ -233,7 +262,7 @@ class OpenCVCamera(Camera):
             s = self._stats
             return CameraStats(
                 s.grabbed, s.decoded, s.dropped, s.read_failures, s.reconnects, s.connected,
-                s.last_grab_ns, s.last_error, dict(s.extra),
+                s.last_grab_ns, s.last_error, dict(s.extra), s.handed_encoded,
             )
 
     def grab_times(self) -> list[int]:
@@ -259,7 +288,8 @@ class OpenCVCamera(Camera):
         self._release()
         self._fail_pending(f"camera {self.name}: closed")
 
-    def request(self, not_before_ns: int | None = None, skip: int = 0) -> Future[Frame]:
+    def request(self, not_before_ns: int | None = None, skip: int = 0,
+                encoded: bool = False) -> Future[Frame]:
         fut: Future[Frame] = Future()
         with self._cond:
             if self._ended is not None:
@@ -271,7 +301,7 @@ class OpenCVCamera(Camera):
             # "next grab after this call" is expressed as a time bound, so a request never
             # takes a frame that was grabbed before it was made.
             nb = self._clock() if not_before_ns is None else not_before_ns
-            self._requests.append(_Request(nb, max(0, skip), fut))
+            self._requests.append(_Request(nb, max(0, skip), fut, encoded))
             self._cond.notify_all()
         return fut
 
@@ -369,7 +399,12 @@ class OpenCVCamera(Camera):
                 "height": float(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
             }
             self._frames_in_source = max(0, int(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+        raw = False
+        if self._keep_compressed and spec.kind != "images":
+            codec = self.cfg.fourcc if spec.kind == "device" else fourcc_text(cap.get(cv2.CAP_PROP_FOURCC))
+            raw = codec in MJPG_CODES and enable_raw_mode(cap, spec.kind)
         with self._cond:
+            self.raw_mode = raw
             self._cap = cap
             self._settings = settings
             self._stats.connected = True
@@ -463,17 +498,28 @@ class OpenCVCamera(Camera):
         self._last_good = time.monotonic_ns()
         if not wanting:
             return
-        ok, bgr = self._cap.retrieve()
-        if not ok or bgr is None or bgr.ndim != 3:
+        ok, buf = self._cap.retrieve()
+        data = buf if ok and is_jpeg(buf) and buf.ndim <= 2 and buf.shape[0] <= 1 else None
+        rgb = None
+        try:
+            if data is None:
+                if not ok or buf is None or buf.ndim != 3:
+                    raise DataError("retrieve() returned no image")
+                rgb = cv2.cvtColor(buf, cv2.COLOR_BGR2RGB)
+            elif not all(r.encoded for r in wanting):
+                rgb = decode_jpeg(data)
+        except DataError as e:
             with self._cond:
                 self._stats.read_failures += 1
-                self._stats.last_error = "retrieve() returned no image"
+                self._stats.last_error = str(e)
                 self._requests = wanting + self._requests  # try again with the next grab
             return
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        frame = Frame(image=rgb, timestamp_ns=ts, index=index)
+        frame = Frame(image=rgb, timestamp_ns=ts, index=index, data=data)
         with self._cond:
-            self._stats.decoded += 1
+            if rgb is not None:
+                self._stats.decoded += 1
+            else:
+                self._stats.handed_encoded += 1
         for r in wanting:
             if not r.future.done():
                 r.future.set_result(frame)

@@ -13,8 +13,20 @@ fit (``DataError``) is counted and skipped. Anything else — a programming erro
 ``ConfigError`` such as a rail move beyond its limits — is logged with its traceback and stops
 the pipeline; ``failed`` holds it and the daemon exits non-zero (systemd restarts it).
 
+Two-phase capture: the capture stage asks the source for a *grabbed* set
+(:meth:`capture.source.RigSource.grab_set`: the multi-eye rig pairs and skew-checks on the grab
+timestamps and keeps the JPEG bytes), so a set dropped between capture and rectify was never
+decoded; the rectify stage decodes the set it takes (:meth:`~capture.source.RigSource.decode_set`,
+views in parallel, at the rectifier's :attr:`~calibration.rectify.Rectifier.decode_scale`) and
+rectifies it in one remap per view.
+
+Consumers pull at their own rate: the buffer side takes every set, or at most ``take_hz`` sets/s
+(the newest each time; the rest are never decoded); anyone else — the live view — calls
+:meth:`Pipeline.newest` when it wants a set. A set taken by several consumers is decoded and
+rectified once.
+
 Per-stage counters: ``in``, ``out``, ``dropped``, ``errors`` and the output rate (items/s over
-the last 32 items), from :meth:`Pipeline.stats`.
+the last 32 items), from :meth:`Pipeline.stats`; ``decoded_sets`` counts sets decoded.
 """
 
 from __future__ import annotations
@@ -24,6 +36,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import cv2
@@ -92,6 +105,37 @@ def resize_multiview(mv: Multiview, height: int, width: int) -> Multiview:
     )
 
 
+class OncePerSet:
+    """``fn(item)`` computed at most once per item however many threads ask for it (the last
+    ``keep`` items are remembered); a second caller waits for the first one's result."""
+
+    def __init__(self, fn: Callable[[object], Multiview], keep: int = 2):
+        self._fn = fn
+        self._keep = keep
+        self._lock = threading.Lock()
+        self._done: collections.OrderedDict[int, tuple[object, Future]] = collections.OrderedDict()
+        self.computed = 0
+
+    def __call__(self, item) -> Multiview:
+        with self._lock:
+            hit = self._done.get(id(item))
+            owner = hit is None or hit[0] is not item
+            if owner:
+                fut: Future = Future()
+                self._done[id(item)] = (item, fut)  # holding item keeps its id unique
+                while len(self._done) > self._keep:
+                    self._done.popitem(last=False)
+            else:
+                fut = hit[1]
+        if owner:
+            try:
+                fut.set_result(self._fn(item))
+                self.computed += 1
+            except BaseException as e:
+                fut.set_exception(e)
+        return fut.result()
+
+
 class Pipeline:
     """source → rectify → buffer (→ record), one thread per stage.
 
@@ -103,6 +147,8 @@ class Pipeline:
     max_scenes: stop capturing after this many view sets (``finished`` is set).
     require_rectified: refuse raw scenes (training needs rectified views; recording raw
         frames does not).
+    take_hz: the buffer side takes at most this many sets per second, always the newest (None:
+        every set it keeps up with); sets it skips are never decoded.
     """
 
     def __init__(
@@ -117,6 +163,7 @@ class Pipeline:
         record_queue: int = 8,
         max_scenes: int | None = None,
         require_rectified: bool = True,
+        take_hz: float | None = None,
     ):
         self.source = source
         self.rectifier = rectifier
@@ -126,7 +173,11 @@ class Pipeline:
         self.size = size or ((buffer.height, buffer.width) if buffer is not None else None)
         self.max_scenes = max_scenes
         self.require_rectified = require_rectified
-        self._raw = Mailbox(2)
+        self.take_hz = take_hz
+        self._raw = Mailbox(1 if take_hz else 2)  # paced: the one waiting set is the newest
+        self._process = OncePerSet(self._decode_rectify)
+        self._latest = None  # the newest grabbed set (for newest())
+        self._latest_cv = threading.Condition()
         self._rect = Mailbox(2)
         self._rec_box = Mailbox(record_queue)
         self.stages = {n: StageStats(n) for n in ("capture", "rectify", "buffer", "record")}
@@ -145,7 +196,8 @@ class Pipeline:
             self.source.open()
         targets = [
             ("capture", self._capture_loop),
-            ("rectify", lambda: self._stage("rectify", self._raw, 0, self._rectify)),
+            ("rectify", lambda: self._stage("rectify", self._raw, 0, self._rectify,
+                                            pace_s=1.0 / self.take_hz if self.take_hz else 0.0)),
             ("buffer", lambda: self._stage("buffer", self._rect, 1, self._buffer)),
         ]
         if self.record is not None:  # a full disk costs scenes, not the run
@@ -197,7 +249,7 @@ class Pipeline:
         backoff = BACKOFF_S[0]
         while not self._stop.is_set():
             try:
-                mv = self.source.capture()
+                mv = self.source.grab_set()
             except StopIteration:
                 log.info("pipeline: source has no more scenes")
                 self.finished.set()
@@ -228,6 +280,9 @@ class Pipeline:
             backoff = BACKOFF_S[0]
             st.n_in += 1
             self.last_skew_ns = mv.skew_ns
+            with self._latest_cv:
+                self._latest = mv
+                self._latest_cv.notify_all()
             self._raw.put(mv)
             st.mark_out()
             if self.max_scenes is not None and st.n_out >= self.max_scenes:
@@ -245,14 +300,22 @@ class Pipeline:
             log.warning("pipeline: reopening the source failed: %s", e)
 
     def _stage(self, name: str, inbox: Mailbox, upstream: int, work: Callable[[Multiview], bool],
-               faults: tuple[type[BaseException], ...] = (DataError,)) -> None:
+               faults: tuple[type[BaseException], ...] = (DataError,), pace_s: float = 0.0) -> None:
         """The loop of a downstream stage: take from ``inbox`` until stopping and the upstream
         thread (index ``upstream``) has ended with nothing left; ``work`` returns False to not
-        count the item out. ``faults`` (a scene that does not fit) are counted and skipped."""
+        count the item out. ``faults`` (a scene that does not fit) are counted and skipped.
+        ``pace_s``: take at most one item per this many seconds."""
         st = self.stages[name]
         up = self._threads[upstream]
+        next_take = 0.0
         while True:
+            if pace_s and not self._stop.is_set():
+                wait = next_take - time.monotonic()
+                if wait > 0 and self._stop.wait(wait):
+                    continue
             mv = inbox.get(0.1)
+            if mv is not None and pace_s:
+                next_take = max(next_take + pace_s, time.monotonic())
             if mv is None:
                 if self._stop.is_set() and not up.is_alive() and not len(inbox):
                     return
@@ -268,14 +331,39 @@ class Pipeline:
             if done is not False:
                 st.mark_out()
 
-    def _rectify(self, mv: Multiview) -> None:
+    @property
+    def decode_scale(self) -> int:
+        """The scale the rectifier wants raw frames decoded at (1 without a rectifier)."""
+        return int(getattr(self.rectifier, "decode_scale", 1))
+
+    def _decode_rectify(self, grabbed) -> Multiview:
+        mv = self.source.decode_set(grabbed, self.decode_scale)
         if not mv.rectified and self.rectifier is not None:
             mv = self.rectifier(mv)
         if not mv.rectified and self.require_rectified:
             raise DataError("scene is not rectified and no rectifier is set")
         if self.size is not None and mv.rectified:
             mv = resize_multiview(mv, *self.size)
-        self._rect.put(mv)
+        return mv
+
+    def _rectify(self, grabbed) -> None:
+        self._rect.put(self._process(grabbed))
+
+    def newest(self, after_seq: int | None = None, timeout_s: float = 0.0) -> Multiview | None:
+        """The newest grabbed set, decoded and rectified at the working size — on this thread
+        unless another consumer took the same set — or None when no set newer than
+        ``after_seq`` arrives within ``timeout_s``. For consumers with their own rate (the live
+        view); the sets they skip are never decoded for them. DataError when it does not fit."""
+        deadline = time.monotonic() + timeout_s
+        with self._latest_cv:
+            while (self._latest is None
+                   or (after_seq is not None and self._latest.seq <= after_seq)):
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set():
+                    return None
+                self._latest_cv.wait(left)
+            grabbed = self._latest
+        return self._process(grabbed)
 
     def _buffer(self, mv: Multiview) -> None:
         accepted = self.buffer.push(mv) if self.buffer is not None else True
@@ -301,6 +389,7 @@ class Pipeline:
             out[f"{name}_rejected"] = float(st.rejected)
             out[f"{name}_rate"] = st.rate
         out["dropped_before_rectify"] = float(self._raw.dropped)
+        out["decoded_sets"] = float(self._process.computed)
         out["dropped_before_buffer"] = float(self._rect.dropped)
         if self.record is not None:
             out["dropped_before_record"] = float(self._rec_box.dropped)

@@ -37,6 +37,16 @@ class RigSpec(Protocol):
     rectify: WorkingSize
 
 
+class GrabbedSet(Protocol):
+    """A synchronized set grabbed but not decoded yet (:meth:`RigSource.grab_set`)."""
+
+    seq: int
+    timestamps_ns: dict[str, int]
+
+    @property
+    def skew_ns(self) -> int: ...
+
+
 class RigSource(abc.ABC):
     """A source of synchronized view sets. Use as a context manager or call open()/close()."""
 
@@ -53,6 +63,17 @@ class RigSource(abc.ABC):
     @abc.abstractmethod
     def close(self) -> None:
         """Release devices. Safe to call twice."""
+
+    def grab_set(self) -> GrabbedSet | Multiview:
+        """Block until the next complete view set, leaving it undecoded where the source can
+        (the multi-eye rig keeps the cameras' JPEG bytes); :meth:`decode_set` turns it into a
+        Multiview. A set nobody decodes costs no decode. Default: :meth:`capture`."""
+        return self.capture()
+
+    def decode_set(self, grabbed: GrabbedSet | Multiview, scale: int = 1) -> Multiview:
+        """The Multiview of a :meth:`grab_set` result, decoded at 1/``scale`` (1, 2 or 4) of the
+        raw size where the source decodes (a decoded set is returned as it is)."""
+        return grabbed  # type: ignore[return-value]
 
     def stats(self) -> dict[str, float]:
         """Counters for logs and the viewer (grabbed, dropped, reconnects, skew …)."""
