@@ -85,6 +85,7 @@ class Daemon:
         self.stop_reason = ""
         self._opened: RigSource | None = None
         self.writer = None
+        self.recording_stopped = ""  # why --record stopped writing (a full disk), if it did
 
     # -- construction --------------------------------------------------------------------------
     def _build_source(self) -> RigSource:
@@ -170,7 +171,7 @@ class Daemon:
             from capture.recorder import SceneWriter
 
             self.writer = SceneWriter(self.opts.record_dir)
-            record = self.writer.write
+            record = self._record
             log.info("recording rectified scenes to %s", self.opts.record_dir)
         self.pipeline = Pipeline(source, rectifier=rectifier, buffer=self.buffer, size=(h, w),
                                  record=record)
@@ -274,11 +275,25 @@ class Daemon:
         self.result.update(self._counters())
         self.result["stop_reason"] = self.stop_reason
         self.result["started_from"] = self.started_from
+        if self.writer is not None:
+            self.result["recorded"] = self.writer.written
+            self.result["recording_stopped"] = self.recording_stopped
         log.info("stopped in %.2f s", time.monotonic() - t0)
         failed = any(x.failed is not None for x in (self.loop, self.pipeline, self.stream))
         return 1 if failed or not ok else 0
 
     # -- reporting -----------------------------------------------------------------------------
+    def _record(self, mv: Multiview) -> None:
+        """``--record``: write the scene; a failed write (a full disk) stops the recording, once,
+        with one warning, and fine-tuning carries on."""
+        if self.recording_stopped:
+            return
+        try:
+            self.writer.write(mv)
+        except DataError as e:
+            self.recording_stopped = str(e)
+            log.warning("recording stopped, fine-tuning continues: %s", e)
+
     def _counters(self) -> dict[str, float]:
         out: dict[str, float] = {}
         out.update(self.pipeline.stats())

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from rig.app.commands.args import add_rig_arg
-from rig.errors import ConfigError
+from rig.errors import ConfigError, DataError
 
 log = logging.getLogger("rigd.app.commands.capture")
 
@@ -86,11 +86,18 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
     enough = threading.Event()
     lock = threading.Lock()
 
+    failure: list[DataError] = []  # the write that stopped the recording (a full disk)
+
     def record(mv):
         with lock:  # exactly --scenes N, however many the pipeline still holds at the end
-            if args.scenes is not None and writer.written >= args.scenes:
+            if failure or (args.scenes is not None and writer.written >= args.scenes):
                 return
-            path = writer.write(mv)
+            try:
+                path = writer.write(mv)
+            except DataError as e:  # disk full, folder gone: every scene after would fail too
+                failure.append(e)
+                enough.set()
+                return
         log.debug("scene written: %s", path)
         _progress(writer.written, args.scenes, t0, writer.bytes_written, args.quiet)
         if args.scenes is not None and writer.written >= args.scenes:
@@ -124,7 +131,9 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
     dt = time.monotonic() - t0
     st = pipe.stats()
     why = f" (stopped by {stop.signal_name})" if stop.signal_name else ""
-    dropped = int(st["dropped_before_record"] + st["dropped_before_rectify"])
+    if failure:
+        why = " (recording stopped: see the error)"
+    dropped = 0 if failure else int(st["dropped_before_record"] + st["dropped_before_rectify"])
     print(
         f"captured {writer.written} scene(s) to {args.out} in {dt:.1f} s "
         f"({writer.bytes_written / 1e6:.1f} MB, {writer.written / max(dt, 1e-9):.2f} scenes/s){why}"
@@ -133,6 +142,8 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
     if pipe.failed is not None:
         log.error("capture stopped: a pipeline stage failed (%s: %s)", type(pipe.failed).__name__,
                   pipe.failed)
+    if failure:
+        raise failure[0]  # one line, exit 2: the scenes written before it are complete
     return 1 if stuck or pipe.failed is not None else 0
 
 

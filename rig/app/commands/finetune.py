@@ -137,6 +137,10 @@ def format_summary(result: dict) -> str:
         f"{int(result.get('stream_dropped_queue', 0) + result.get('stream_dropped_offline', 0))}"
         f" of {int(result.get('stream_submitted', 0))}",
     ]
+    if "recorded" in result:
+        lines.append(f"  recorded {result['recorded']} scene(s)"
+                     + (f"; recording stopped: {result['recording_stopped']}"
+                        if result.get("recording_stopped") else ""))
     s, e = result.get("start"), result.get("end")
     if s and e:
         lines.append(
