@@ -4,29 +4,31 @@ The streams are recorded first: the sim rig's raw frames (its TRUE raw cameras: 
 distortion, pose errors; rendered at 960×540 and upscaled ×2) written as one MJPG ``.avi`` per
 view into a temporary folder. They are replayed through the real drivers — one
 :class:`~capture.opencv_camera.OpenCVCamera` per view (paced at 30 fps on the monotonic clock
-like a free-running camera, looping), a :class:`~capture.multieye.MultiEyeRig` pairing the
-grabs into sets — then the daemon's :class:`~capture.pipeline.Pipeline` rectifies each set with a
-calibration made by the calibration API from those true cameras
-(:func:`calibration.collinear.collinear_rectify`, one remap per view straight to the working
-size) and pushes it into the :class:`~capture.ringbuffer.RingBuffer`.
+like a free-running camera, looping; MJPG kept compressed in OpenCV's raw mode), a
+:class:`~capture.multieye.MultiEyeRig` pairing the grabs into sets on their timestamps — then the
+daemon's :class:`~capture.pipeline.Pipeline` decodes the sets a consumer takes (views in
+parallel, at the rectifier's decode scale) and rectifies them with a calibration made by the
+calibration API from those true cameras (one remap per view straight to the working size) into
+the :class:`~capture.ringbuffer.RingBuffer`.
 
-Measured over a window after a warm-up:
-- sustained sets/s into the buffer, and what was dropped where (camera grabs not decoded, sets
-  dropped for skew, hand-offs dropped between stages);
-- CPU per stage, ms per set: each thread's own CPU clock (``time.thread_time``) read at its
-  calls — camera readers (grab + decode + BGR→RGB, read at each ``grab()`` of the wrapped
-  VideoCapture), the capture stage (pairing grabs into sets), rectify, buffer — and the whole
-  process (``time.process_time``), as cores in use;
-- baseline in the same run: bare decode + remap, one thread, no driver: ``VideoCapture.read`` of
-  the three files and ``cv2.remap`` with the same maps, as fast as it goes — the floor of the
-  work per set. Ratios: pipeline CPU per set / bare CPU per set, and pipeline sets/s / bare sets/s.
+Cases, each over a window after a warm-up: the buffer takes every set; the buffer takes
+``--slow-hz`` sets/s (a trainer's pace) while a viewer pulls ``--view-hz`` sets/s through
+:meth:`~capture.pipeline.Pipeline.newest`. Reported per case: sets/s per consumer, sets grabbed,
+decoded and dropped (skew), skew mean/p95, cores in use (process CPU / wall) and process CPU per
+delivered set. Baseline in the same run: bare full decode + remap, one thread, no driver
+(``VideoCapture.read`` of the three files and ``cv2.remap`` with the same maps, as fast as it
+goes) — the floor of the work per set; measured before and after the cases, averaged. Also the
+bare floor with reduced-scale decode (``cv2.imdecode`` at the decode scale), for comparison.
+``--busy N`` runs N busy-looping processes beside it (a loaded machine).
 
-    python -m benchmarks.bench_pipeline [--quick] [--seconds S] [--size 640x360] [--threads 1]
+    python -m benchmarks.bench_pipeline [--quick] [--seconds S] [--size 640x360] [--busy 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -41,8 +43,9 @@ from calibration.collinear import CameraGeometry
 from calibration.pipeline import calibration_from_geometry
 from calibration.rectify import Rectifier
 from capture.camera import CameraConfig
+from capture.decode import decode_jpeg
 from capture.multieye import MultiEyeRig
-from capture.opencv_camera import OpenCVCamera, default_capture_factory
+from capture.opencv_camera import OpenCVCamera
 from capture.pipeline import Pipeline
 from capture.ringbuffer import RingBuffer
 from capture.sim import SimConfig, SimRig
@@ -88,82 +91,6 @@ def true_calibration(rig: SimRig, size: tuple[int, int]) -> Calibration:
     return calibration_from_geometry(cams, "center", size, 0.02, "sim-true-cameras", "bench-pipeline")
 
 
-# ---------------------------------------------------------------------------- CPU probes
-
-class CpuProbe:
-    """Cumulative CPU seconds of the threads that call :meth:`mark`: each thread's own clock as
-    last read (a camera's first grab runs on the opening thread, later ones on its reader, and a
-    reopened camera gets a new reader thread)."""
-
-    def __init__(self):
-        self.by_thread: dict[int, float] = {}
-
-    def mark(self) -> None:
-        self.by_thread[threading.get_ident()] = time.thread_time()
-
-    def reading(self) -> dict[int, float]:
-        return dict(self.by_thread)
-
-
-def cpu_between(a: dict[int, float], b: dict[int, float]) -> float:
-    """CPU seconds spent between two readings (a thread new in ``b`` counts from 0)."""
-    return sum(v - a.get(t, 0.0) for t, v in b.items())
-
-
-class _TimedCapture:
-    """A cv2.VideoCapture whose ``grab()`` marks the reader thread's CPU clock."""
-
-    def __init__(self, cap, probe: CpuProbe):
-        self._cap, self._probe = cap, probe
-
-    def grab(self):
-        self._probe.mark()
-        return self._cap.grab()
-
-    def __getattr__(self, name):
-        return getattr(self._cap, name)
-
-
-class _TimedSource:
-    def __init__(self, source, probe: CpuProbe):
-        self._s, self.probe = source, probe
-
-    def open(self):
-        self._s.open()
-
-    def close(self):
-        self._s.close()
-
-    def capture(self):
-        mv = self._s.capture()
-        self.probe.mark()
-        return mv
-
-    def __getattr__(self, name):
-        return getattr(self._s, name)
-
-
-class _TimedCall:
-    def __init__(self, fn, probe: CpuProbe):
-        self._fn, self.probe = fn, probe
-
-    def __call__(self, mv):
-        out = self._fn(mv)
-        self.probe.mark()
-        return out
-
-
-class _TimedBuffer:
-    def __init__(self, buffer: RingBuffer, probe: CpuProbe):
-        self.buffer, self.probe = buffer, probe
-        self.height, self.width = buffer.height, buffer.width
-
-    def push(self, mv) -> bool:
-        ok = self.buffer.push(mv)
-        self.probe.mark()
-        return ok
-
-
 # ---------------------------------------------------------------------------- runs
 
 def bare_decode_remap(paths: dict[str, Path], rect: Rectifier, n_sets: int) -> dict[str, float]:
@@ -200,86 +127,137 @@ def bare_decode_remap(paths: dict[str, Path], rect: Rectifier, n_sets: int) -> d
             "decode_ms_per_set": dec / n_sets * 1e3, "remap_ms_per_set": rem / n_sets * 1e3}
 
 
-def pipeline_run(paths: dict[str, Path], calib: Calibration, seconds: float,
-                 warmup_s: float) -> dict:
-    cam_probes = {v: CpuProbe() for v in paths}
+def bare_reduced_decode_remap(paths: dict[str, Path], rect: Rectifier, n_sets: int) -> dict[str, float]:
+    """Like :func:`bare_decode_remap`, with the JPEG bytes decoded by ``cv2.imdecode`` at the
+    rectifier's decode scale and remapped with the scaled maps."""
+    caps = {}
+    for v, p in paths.items():
+        caps[v] = cv2.VideoCapture(str(p))
+        caps[v].set(cv2.CAP_PROP_FORMAT, -1)
+    scale = rect.decode_scale
+    W, H = rect.size
+    out = {v: np.empty((H, W, 3), np.uint8) for v in paths}
 
+    def read(v):
+        ok, buf = caps[v].read()
+        if not ok:
+            caps[v].set(cv2.CAP_PROP_POS_FRAMES, 0)
+            ok, buf = caps[v].read()
+        return buf
+
+    for v in paths:
+        rect.remap_view(v, decode_jpeg(read(v), scale), out[v], scale)
+    c0, w0 = time.thread_time(), time.perf_counter()
+    for _ in range(n_sets):
+        for v in paths:
+            rect.remap_view(v, decode_jpeg(read(v), scale), out[v], scale)
+    cpu, wall = time.thread_time() - c0, time.perf_counter() - w0
+    for c in caps.values():
+        c.release()
+    return {"sets_per_s": n_sets / wall, "cpu_ms_per_set": cpu / n_sets * 1e3, "scale": scale}
+
+
+def pipeline_run(paths: dict[str, Path], calib: Calibration, seconds: float, warmup_s: float,
+                 take_hz: float | None, view_hz: float | None) -> dict:
     def make_camera(view: str, path: Path) -> OpenCVCamera:
         cfg = CameraConfig(source=str(path), width=RAW[0], height=RAW[1], fps=FPS, fourcc="MJPG")
-
-        def factory(source, api, params):
-            return _TimedCapture(default_capture_factory(source, api, params), cam_probes[view])
-
-        return OpenCVCamera(cfg, view, capture_factory=factory, pace=True, loop=True)
+        return OpenCVCamera(cfg, view, pace=True, loop=True)
 
     cams = {v: make_camera(v, p) for v, p in paths.items()}
     rig = MultiEyeRig(cams, baseline_m=0.04)
     W, H = calib.rectified_size
-    probes = {"capture": CpuProbe(), "rectify": CpuProbe(), "buffer": CpuProbe()}
     # min_change 0: every set is stored (the replay loops a short, slowly drifting scene; the
     # near-duplicate skip would otherwise decide how much buffer work is measured)
     ring = RingBuffer(32, list(paths), H, W, min_change=0.0)
-    pipe = Pipeline(_TimedSource(rig, probes["capture"]),
-                    rectifier=_TimedCall(Rectifier(calib), probes["rectify"]),
-                    buffer=_TimedBuffer(ring, probes["buffer"]), size=(H, W))
+    pipe = Pipeline(rig, rectifier=Rectifier(calib), buffer=ring, size=(H, W), take_hz=take_hz)
+    viewed = [0]
+    stop = threading.Event()
+
+    def viewer():
+        seq = None
+        while not stop.is_set():
+            t = time.monotonic()
+            mv = pipe.newest(after_seq=seq, timeout_s=1.0)
+            if mv is not None:
+                seq = mv.seq
+                viewed[0] += 1
+            stop.wait(max(0.0, 1.0 / view_hz - (time.monotonic() - t)))
 
     def snapshot():
         st = pipe.stats()
         cam = {v: c.stats for v, c in cams.items()}
         return {
             "wall": time.perf_counter(), "proc": time.process_time(),
-            "sets": st["buffer_out"], "captured": st["capture_out"],
-            "cpu": {k: p.reading() for k, p in probes.items()},
-            "cam_cpu": {v: p.reading() for v, p in cam_probes.items()},
+            "sets": st["buffer_out"], "captured": st["capture_out"], "viewed": viewed[0],
+            "decoded_sets": st["decoded_sets"],
             "grabbed": sum(s.grabbed for s in cam.values()),
-            "decoded": sum(s.decoded for s in cam.values()),
             "skew_dropped": float(rig.skew.dropped),
             "drop_rect": st["dropped_before_rectify"], "drop_buf": st["dropped_before_buffer"],
-            "threads": threading.active_count(),
+            "skews": len(rig.skew.skews_ms),
         }
 
     pipe.start()
+    vt = None
+    if view_hz:
+        vt = threading.Thread(target=viewer, daemon=True)
+        vt.start()
     try:
         time.sleep(warmup_s)
+        rig.skew.skews_ms.clear()
         a = snapshot()
         time.sleep(seconds)
         b = snapshot()
     finally:
+        stop.set()
+        if vt is not None:
+            vt.join(2.0)
         stuck = pipe.stop()
     dt = b["wall"] - a["wall"]
     sets = b["sets"] - a["sets"]
-    per_set = max(sets, 1)
-    stage_ms = {k: cpu_between(a["cpu"][k], b["cpu"][k]) / per_set * 1e3 for k in probes}
-    cam_ms = sum(cpu_between(a["cam_cpu"][v], b["cam_cpu"][v]) for v in paths) / per_set * 1e3
-    proc_ms = (b["proc"] - a["proc"]) / per_set * 1e3
+    viewed_n = b["viewed"] - a["viewed"]
+    delivered = max(sets + viewed_n, 1)
+    skews = np.asarray(rig.skew.skews_ms, np.float64)
+    proc = b["proc"] - a["proc"]
     return {
-        "seconds": dt, "sets": sets, "sets_per_s": sets / dt,
+        "take_hz": take_hz, "view_hz": view_hz,
+        "seconds": dt, "sets": sets, "sets_per_s": sets / dt, "viewed_per_s": viewed_n / dt,
         "captured_per_s": (b["captured"] - a["captured"]) / dt,
+        "decoded_sets_per_s": (b["decoded_sets"] - a["decoded_sets"]) / dt,
         "grabs_per_s_per_camera": (b["grabbed"] - a["grabbed"]) / dt / len(paths),
-        "decoded_per_s_per_camera": (b["decoded"] - a["decoded"]) / dt / len(paths),
         "skew_dropped": b["skew_dropped"] - a["skew_dropped"],
+        "skew_mean_ms": float(skews.mean()) if skews.size else float("nan"),
+        "skew_p95_ms": float(np.percentile(skews, 95)) if skews.size else float("nan"),
         "dropped_before_rectify": b["drop_rect"] - a["drop_rect"],
         "dropped_before_buffer": b["drop_buf"] - a["drop_buf"],
-        "cpu_ms_per_set": {"camera readers (grab + decode + RGB)": cam_ms, **stage_ms,
-                           "process total": proc_ms},
-        "cores_in_use": (b["proc"] - a["proc"]) / dt,
+        "cpu_ms_per_delivered_set": proc / delivered * 1e3,
+        "cores_in_use": proc / dt,
+        "decode_scale": pipe.decode_scale,
         "buffer_bytes": ring.nbytes, "threads_stuck_at_stop": stuck,
     }
 
 
+def busy_processes(n: int) -> list[subprocess.Popen]:
+    """``n`` processes that spin a core each (stopped by the caller)."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="short recording and window")
-    ap.add_argument("--seconds", type=float, default=None, help="measurement window (s)")
+    ap.add_argument("--quick", action="store_true", help="short recording and windows")
+    ap.add_argument("--seconds", type=float, default=None, help="measurement window per case (s)")
     ap.add_argument("--frames", type=int, default=None, help="frames per recorded stream")
     ap.add_argument("--size", default="640x360", help="rectified working WxH")
     ap.add_argument("--threads", type=int, default=1, help="cv2.setNumThreads (0 = default)")
+    ap.add_argument("--slow-hz", type=float, default=2.0, help="the slow consumer's sets/s")
+    ap.add_argument("--view-hz", type=float, default=0.0, help="a viewer's sets/s beside it (0: none)")
+    ap.add_argument("--busy", type=int, default=0, help="busy-looping processes run beside it")
     a = ap.parse_args(argv)
     if a.threads > 0:
         cv2.setNumThreads(a.threads)
     W, H = (int(x) for x in a.size.split("x"))
-    seconds = a.seconds or (4.0 if a.quick else 20.0)
+    seconds = a.seconds or (5.0 if a.quick else 20.0)
     n_frames = a.frames or (6 if a.quick else 24)
+    warm = 1.5 if a.quick else 3.0
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
         t0 = time.perf_counter()
         paths, rig = record_streams(Path(tmp), n_frames)
@@ -287,39 +265,48 @@ def main(argv: list[str] | None = None) -> None:
         mb = sum(p.stat().st_size for p in paths.values()) / 1e6
         calib = true_calibration(rig, (W, H))
         rect = Rectifier(calib)
-        bare_before = bare_decode_remap(paths, rect, max(10, n_frames))
-        live = pipeline_run(paths, calib, seconds, warmup_s=1.5 if a.quick else 3.0)
-        bare_after = bare_decode_remap(paths, rect, max(10, n_frames))
+        busy = busy_processes(a.busy)
+        try:
+            bare_before = bare_decode_remap(paths, rect, max(10, n_frames))
+            reduced = bare_reduced_decode_remap(paths, rect, max(10, n_frames))
+            every = pipeline_run(paths, calib, seconds, warm, None, None)
+            slow = pipeline_run(paths, calib, seconds, warm, a.slow_hz, a.view_hz or None)
+            bare_after = bare_decode_remap(paths, rect, max(10, n_frames))
+        finally:
+            for b in busy:
+                b.kill()
+                b.wait()
     # the machine is shared: the bare floor is measured before and after, and averaged
     bare = {k: (bare_before[k] + bare_after[k]) / 2 for k in bare_before}
     print(f"3 × {RAW[0]}x{RAW[1]} MJPG at {FPS:g} fps ({n_frames} frames looped, "
           f"{mb / len(paths):.2f} MB per stream, recorded in {rec_s:.1f} s) → rectify to {W}x{H} "
-          f"→ ring buffer; OpenCV threads {cv2.getNumThreads()}; window {live['seconds']:.1f} s")
-    cpu = live["cpu_ms_per_set"]
+          f"→ ring buffer; decode scale 1/{every['decode_scale']}; OpenCV threads "
+          f"{cv2.getNumThreads()}; {a.busy} busy process(es) beside it; window {seconds:g} s per case")
+    floor = bare["cpu_ms_per_set"]
     rows = [
-        ["baseline: bare read + remap (1 thread, as fast as it goes)", bare["sets_per_s"],
-         bare["cpu_ms_per_set"], 1.0, ""],
-        ["  of which JPEG decode (VideoCapture.read)", "", bare["decode_ms_per_set"],
-         bare["decode_ms_per_set"] / bare["cpu_ms_per_set"], ""],
-        ["  of which remap", "", bare["remap_ms_per_set"],
-         bare["remap_ms_per_set"] / bare["cpu_ms_per_set"], ""],
-        ["pipeline: cameras → multi-eye → rectify → buffer", live["sets_per_s"],
-         cpu["process total"], cpu["process total"] / bare["cpu_ms_per_set"],
-         live["sets_per_s"] / bare["sets_per_s"]],
+        ["baseline: bare full decode + remap (1 thread)", bare["sets_per_s"], "", floor, 1.0,
+         "", "", ""],
+        [f"  bare decode at 1/{reduced['scale']} + remap (1 thread)", reduced["sets_per_s"], "",
+         reduced["cpu_ms_per_set"], reduced["cpu_ms_per_set"] / floor, "", "", ""],
     ]
-    for k, v in cpu.items():
-        if k != "process total":
-            rows.append([f"  stage: {k}", "", v, v / bare["cpu_ms_per_set"], ""])
-    report("bench_pipeline", ["case", "sets/s", "CPU ms/set", "CPU ratio to bare",
-                              "rate ratio to bare"], rows,
+    for name, r in (("pipeline: buffer takes every set", every),
+                    (f"pipeline: buffer takes {a.slow_hz:g}/s"
+                     + (f", viewer {a.view_hz:g}/s" if a.view_hz else ""), slow)):
+        rows.append([name, r["sets_per_s"], r["viewed_per_s"], r["cpu_ms_per_delivered_set"],
+                     r["cpu_ms_per_delivered_set"] / floor, r["cores_in_use"],
+                     r["skew_mean_ms"], r["skew_p95_ms"]])
+    report("bench_pipeline", ["case", "buffer sets/s", "viewer sets/s", "CPU ms/delivered set",
+                              "CPU ratio to bare", "cores in use", "skew mean ms", "skew p95 ms"],
+           rows,
            {"raw_size": list(RAW), "fps": FPS, "working_size": [W, H], "frames": n_frames,
-            "bare": bare, "bare_before": bare_before, "bare_after": bare_after, "pipeline": live})
-    print(f"pipeline: {live['sets_per_s']:.1f} sets/s of {FPS:g} offered; cameras grabbed "
-          f"{live['grabs_per_s_per_camera']:.1f}/s and decoded {live['decoded_per_s_per_camera']:.1f}/s "
-          f"each; dropped: {live['skew_dropped']:.0f} sets for skew, "
-          f"{live['dropped_before_rectify']:.0f} before rectify, "
-          f"{live['dropped_before_buffer']:.0f} before the buffer; "
-          f"{live['cores_in_use']:.2f} cores in use")
+            "busy_processes": a.busy, "bare": bare, "bare_before": bare_before,
+            "bare_after": bare_after, "bare_reduced": reduced, "every_set": every,
+            "slow_consumer": slow})
+    for name, r in (("every set", every), ("slow consumer", slow)):
+        print(f"{name}: grabbed {r['grabs_per_s_per_camera']:.1f}/s per camera, paired "
+              f"{r['captured_per_s']:.1f} sets/s, decoded {r['decoded_sets_per_s']:.1f} sets/s; "
+              f"dropped {r['skew_dropped']:.0f} for skew, {r['dropped_before_rectify']:.0f} "
+              f"undecoded before rectify, {r['dropped_before_buffer']:.0f} before the buffer")
 
 
 if __name__ == "__main__":

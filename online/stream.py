@@ -1,9 +1,21 @@
 """Rerun streaming on its own thread, behind a bounded queue that never blocks its callers.
 
 Training and capture hand :class:`StreamFrame` objects to :meth:`RerunStream.submit`, which
-returns at once: when the queue is full the *oldest* queued frame is dropped and counted, so a
-slow viewer costs frames, never steps. The streaming thread does all the work (colour maps,
-back-projection, the Rerun calls).
+returns at once. A *view* frame (images, disparity) goes to a slot that holds only the newest
+one: the viewer always shows the latest set, never a backlog, and a superseded view frame is
+dropped and counted. Scalar-only frames wait in a small queue whose *oldest* frame is dropped
+when it is full, so a slow viewer costs frames, never steps. The streaming thread does all the
+work (colour maps, JPEG encoding, back-projection, the Rerun calls).
+
+Size and rate, after Rerun's own guidance: view frames are logged at most ``rate_hz`` times a
+second; colour images (the views, the colourized disparity and σ) as JPEG (``rr.EncodedImage``,
+``jpeg_quality``); the side views, the depth image (uint16 mm) and the point cloud only every
+``side_every_s`` / ``depth_every_s`` seconds; static data (coordinates, the pinhole, the
+blueprint) once per sink. The chunk batcher (``rr.ChunkBatcherConfig``) collects rows for
+``flush_tick_s`` (longer for a file than for a live viewer) or ``flush_bytes``, so a recording
+holds few, large chunks. :meth:`RerunStream.close` flushes and disconnects (which writes the
+.rrd footer); :meth:`RerunStream.abort` does the same, bounded, for an exit-now path (a second
+signal).
 
 Sinks (``StreamConfig.sink``):
 
@@ -20,11 +32,11 @@ Sinks (``StreamConfig.sink``):
 
 Entity tree (all under one recording; timelines ``step`` and ``capture_time``):
 
-- ``rig/<view>``: rectified input images (Image);
-- ``disparity``: colourized center disparity (Image, turbo map over [0, max_disp] px);
-- ``uncertainty``: colourized σ = exp(log σ) of the photometric residual (Image, magma);
+- ``rig/<view>``: rectified input images (EncodedImage, JPEG);
+- ``disparity``: colourized center disparity (EncodedImage, turbo map over [0, max_disp] px);
+- ``uncertainty``: colourized σ = exp(log σ) of the photometric residual (EncodedImage, magma);
 - ``world/camera``: Pinhole of the center camera (static, RDF), ``world/camera/depth``: depth
-  f·b/d in metres (DepthImage), ``world/points``: coloured point cloud (Points3D, camera frame);
+  f·b/d (DepthImage, uint16 mm), ``world/points``: coloured point cloud (Points3D, camera frame);
 - ``loss/<term>``, ``train/steps_per_s``, ``capture/fps``, ``capture/skew_ms``,
   ``drops/<counter>``, ``buffer/fill``, ``eval/epe``, ``eval/bad2``: scalars (Scalars).
 """
@@ -49,6 +61,7 @@ import numpy as np
 
 from rig.configfile import POSITIVE, setting
 from rig.errors import DEVICE_FAULTS, ConfigError, DeviceError
+from rig.exithooks import forget_exit_now, on_exit_now
 from rig.mailbox import Mailbox
 from rig.views import TRIPLET
 
@@ -73,7 +86,15 @@ class StreamConfig:
     web_port: int = setting(9090, POSITIVE)
     queue_size: int = setting(8, POSITIVE)
     probe_interval_s: float = setting(1.0, POSITIVE)
-    points_stride: int = setting(2, POSITIVE)  # point cloud keeps every n-th pixel per axis
+    points_stride: int = setting(4, POSITIVE)  # point cloud keeps every n-th pixel per axis
+    # size and rate (see the module docstring); 0 = every frame
+    rate_hz: float = setting(2.0, (lambda v: v >= 0, "a rate ≥ 0 (0 = every view frame)"))
+    jpeg_quality: int = setting(75, (lambda v: 1 <= v <= 100, "a JPEG quality from 1 to 100"))
+    side_every_s: float = setting(10.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = every view frame)"))
+    depth_every_s: float = setting(10.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = every view frame)"))
+    # chunk batcher tick; 0 = 2 s for a file, 0.1 s for a live viewer
+    flush_tick_s: float = setting(0.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = by sink)"))
+    flush_bytes: int = setting(8 << 20, POSITIVE)
     # colour-map range of the disparity image (px)
     max_disp: float = setting(64.0, derived="the network preset's max disparity")
     app_id: str = "rigd"
@@ -228,6 +249,13 @@ class RerunStream:
     def __init__(self, cfg: StreamConfig):
         self.cfg = cfg
         self._queue = Mailbox(cfg.queue_size)
+        self._view = Mailbox(1)  # the newest view frame only
+        self._next_view = 0.0  # monotonic time the next view frame may be logged
+        self._last_side = self._last_depth = -1e18
+        self.bytes_jpeg = 0  # JPEG bytes logged (colour images)
+        self._aborted = False
+        self._submit_lock = threading.Lock()
+        self.superseded = 0  # view frames replaced by a newer one before they were logged
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._rec = None
@@ -253,7 +281,8 @@ class RerunStream:
     def start(self) -> RerunStream:
         import rerun as rr
 
-        self._rec = rr.RecordingStream(self.cfg.app_id, recording_id=self.cfg.recording_id)
+        self._rec = rr.RecordingStream(self.cfg.app_id, recording_id=self.cfg.recording_id,
+                                       batcher_config=self._batcher())
         if self.cfg.sink == "save":
             # The blueprint must go to save(): one given only to init() is not written.
             self._rec.save(self.cfg.path, default_blueprint=default_blueprint(self.cfg.views))
@@ -265,7 +294,19 @@ class RerunStream:
             log.info("rerun: streaming to %s (reconnects when the viewer is up)", self.cfg.url)
         self._thread = threading.Thread(target=self._run, name="rerun-stream", daemon=True)
         self._thread.start()
+        on_exit_now(self.abort)  # a second signal still leaves a readable recording
         return self
+
+    def _batcher(self):
+        """Rows are batched into chunks for ``flush_tick_s`` or ``flush_bytes``: long for a
+        file (few large chunks), short for a live viewer (latency)."""
+        import datetime
+
+        import rerun as rr
+
+        tick = self.cfg.flush_tick_s or (2.0 if self.cfg.sink == "save" else 0.1)
+        return rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=tick),
+                                     flush_num_bytes=int(self.cfg.flush_bytes))
 
     @property
     def enabled(self) -> bool:
@@ -276,16 +317,28 @@ class RerunStream:
         return self._connected
 
     def submit(self, frame: StreamFrame) -> bool:
-        """Queue ``frame`` without blocking; False when an older frame had to be dropped."""
+        """Hand ``frame`` over without blocking; False when an older frame had to be dropped
+        (a view frame replaces the one not logged yet; scalars queue, dropping the oldest)."""
         self.submitted += 1
         if not self.enabled:
             return True
+        if frame.images or frame.disparity is not None:
+            with self._submit_lock:
+                old = self._view.get(0.0) if len(self._view) else None
+                self._view.put(frame)
+            if old is not None:  # superseded: its images go, its values (eval/epe …) stay
+                self.superseded += 1
+                if old.scalars:
+                    self._queue.put(StreamFrame(step=old.step, capture_time_s=old.capture_time_s,
+                                                scalars=old.scalars))
+            self._queue.wake()  # the thread may be waiting on the scalar queue
+            return old is None
         return self._queue.put(frame)
 
     @property
     def dropped_queue(self) -> int:
-        """Frames dropped because the thread fell behind (a slow viewer)."""
-        return self._queue.dropped
+        """Frames dropped because the thread fell behind or a newer view frame replaced them."""
+        return self._queue.dropped + self.superseded
 
     @property
     def dropped(self) -> int:
@@ -301,14 +354,19 @@ class RerunStream:
             "stream_connects": float(self.connects),
             "stream_disconnects": float(self.disconnects),
             "stream_queue": float(len(self._queue)),
+            "stream_jpeg_bytes": float(self.bytes_jpeg),
+            "stream_superseded": float(self.superseded),
         }
 
     def close(self, timeout_s: float = 3.0) -> None:
         """Log what is queued (within ``timeout_s``), flush and close the sink, stop a served
         viewer. Safe to call twice."""
+        forget_exit_now(self.abort)
         deadline = time.monotonic() + timeout_s
         if self._thread is not None:
-            self._queue.drain(timeout_s, self._thread.is_alive)
+            self._next_view = 0.0  # the last view frame goes out now
+            self._view.drain(timeout_s, self._thread.is_alive)
+            self._queue.drain(max(0.0, deadline - time.monotonic()), self._thread.is_alive)
             self._stop.set()
             self._queue.wake()
             self._thread.join(max(0.1, deadline - time.monotonic()))
@@ -327,6 +385,26 @@ class RerunStream:
         if self._viewer is not None:
             _stop_group(self._viewer)
             self._viewer = None
+
+    def abort(self, timeout_s: float = 1.0) -> None:
+        """Exit-now path (a second signal, from the main thread): flush what was logged and
+        disconnect, which writes the .rrd footer, within about ``timeout_s``; nothing queued
+        is logged any more. Safe from a signal handler while the streaming thread runs."""
+        self._aborted = True
+        self._stop.set()
+        rec = self._rec
+        if rec is None:
+            return
+
+        def finish() -> None:
+            try:
+                rec.flush(timeout_sec=max(0.1, timeout_s * 0.7))
+            except Exception as e:
+                log.debug("rerun: flush on abort: %s", e)
+            _quiet_disconnect(rec)
+        t = threading.Thread(target=finish, daemon=True)
+        t.start()
+        t.join(timeout_s)
 
     # -- sinks ---------------------------------------------------------------------------------
     def _serve_host(self) -> str:
@@ -394,11 +472,28 @@ class RerunStream:
             self.failed = e
             log.exception("rerun: the streaming thread failed")
 
+    def _next_frame(self) -> StreamFrame | None:
+        """The newest view frame when one is due (rate_hz), else the oldest queued scalars."""
+        now = time.monotonic()
+        if len(self._view) and now >= self._next_view:
+            frame = self._view.get(0.0)
+            if frame is not None:
+                rate = self.cfg.rate_hz
+                self._next_view = max(self._next_view + 1.0 / rate, now) if rate > 0 else 0.0
+                return frame
+        if len(self._queue):
+            return self._queue.get(0.0)
+        wait = 0.2 if not len(self._view) else min(0.2, max(0.0, self._next_view - now))
+        # wake on either box; the view box's put notifies only its own waiters
+        return self._queue.get(wait) if not len(self._view) else (time.sleep(wait) or None)
+
     def _loop(self) -> None:
         while True:
-            if self._stop.is_set() and not len(self._queue):
+            if self._stop.is_set() and not len(self._queue) and not len(self._view):
                 return
-            frame = self._queue.get(0.2)
+            if self._aborted:
+                return
+            frame = self._next_frame()
             try:
                 self._check_link()
             except SINK_FAULTS as e:
@@ -416,22 +511,37 @@ class RerunStream:
                 self.errors += 1
                 log.warning("rerun: logging frame at step %d failed: %s", frame.step, e)
 
+    def _jpeg(self, rgb: np.ndarray):
+        import rerun as rr
+
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(self.cfg.jpeg_quality)])
+        if not ok:
+            raise ValueError(f"JPEG encoding of a {rgb.shape} image failed")
+        self.bytes_jpeg += int(buf.size)
+        return rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg")
+
     def _log_frame(self, f: StreamFrame) -> None:
         import rerun as rr
 
         rec = self._rec
+        now = time.monotonic()
         rec.set_time("step", sequence=int(f.step))
         if f.capture_time_s is not None:
             rec.set_time("capture_time", timestamp=float(f.capture_time_s))
+        sides = now - self._last_side >= self.cfg.side_every_s
+        if sides and len(f.images) > 1:
+            self._last_side = now
         for view, img in f.images.items():
-            rec.log(f"rig/{view}", rr.Image(img))
+            if view == "center" or sides:
+                rec.log(f"rig/{view}", self._jpeg(img))
         if f.disparity is not None:
             d = f.disparity
-            rec.log("disparity", rr.Image(colorize(d, 0.0, self.cfg.max_disp)))
+            rec.log("disparity", self._jpeg(colorize(d, 0.0, self.cfg.max_disp)))
             if f.log_sigma is not None:
                 sigma = np.exp(np.asarray(f.log_sigma, np.float32))
                 hi = float(np.percentile(sigma, 99)) if sigma.size else 1.0
-                rec.log("uncertainty", rr.Image(colorize(sigma, 0.0, hi, cv2.COLORMAP_MAGMA)))
+                rec.log("uncertainty", self._jpeg(colorize(sigma, 0.0, hi, cv2.COLORMAP_MAGMA)))
             if f.focal_px > 0 and f.baseline_m > 0:
                 h, w = d.shape
                 cam = (f.focal_px, w, h)
@@ -445,12 +555,16 @@ class RerunStream:
                         static=True,
                     )
                     self._last_camera = cam
-                depth = depth_from_disparity(d, f.focal_px, f.baseline_m)
-                rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0))
-                colour = f.images.get("center")
-                if colour is not None and colour.shape[:2] == d.shape:
-                    pts, cols = point_cloud(depth, colour, f.focal_px, self.cfg.points_stride)
-                    rec.log("world/points", rr.Points3D(pts, colors=cols, radii=0.004))
+                    self._last_depth = -1e18  # a new camera model: show its depth at once
+                if now - self._last_depth >= self.cfg.depth_every_s:
+                    self._last_depth = now
+                    depth = depth_from_disparity(d, f.focal_px, f.baseline_m)
+                    mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
+                    rec.log("world/camera/depth", rr.DepthImage(mm, meter=1000.0))
+                    colour = f.images.get("center")
+                    if colour is not None and colour.shape[:2] == d.shape:
+                        pts, cols = point_cloud(depth, colour, f.focal_px, self.cfg.points_stride)
+                        rec.log("world/points", rr.Points3D(pts, colors=cols, radii=0.004))
         for path, value in f.scalars.items():
             rec.log(path, rr.Scalars(float(value)))
         self.last_log_ns = time.monotonic_ns()

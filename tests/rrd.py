@@ -37,9 +37,17 @@ class Recording:
     def scalar_list(self, entity: str) -> list[tuple[int | None, float]]:
         return [(s, v[0]) for s, v in self._column(entity, "Scalars:scalars") if v]
 
+    def encoded_images(self, entity: str) -> list[bytes]:
+        """The blobs (e.g. JPEG bytes) of each EncodedImage logged at ``entity``."""
+        return [bytes(b[0]) for _, b in self._column(entity, "EncodedImage:blob") if b]
+
     def image_sizes(self, entity: str) -> list[tuple[int, int, int]]:
-        """(H, W, channels) of each Image logged at ``entity``."""
-        out = []
+        """(H, W, channels) of each Image or EncodedImage (decoded) logged at ``entity``."""
+        import cv2
+
+        out = [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED).shape
+               for b in self.encoded_images(entity)]
+        out = [(s[0], s[1], s[2] if len(s) > 2 else 1) for s in out]
         fmts = self._column(entity, "Image:format")
         bufs = self._column(entity, "Image:buffer")
         for (_, fmt), (_, buf) in zip(fmts, bufs, strict=True):
@@ -49,13 +57,16 @@ class Recording:
         return out
 
     def depth_images(self, entity: str) -> list[np.ndarray]:
+        """Each DepthImage logged at ``entity``, in metres (float64; divided by its ``meter``)."""
         out = []
         fmts = self._column(entity, "DepthImage:format")
         bufs = self._column(entity, "DepthImage:buffer")
-        for (_, fmt), (_, buf) in zip(fmts, bufs, strict=True):
+        meters = [m[0] if m else 1.0 for _, m in self._column(entity, "DepthImage:meter")]
+        meters += [1.0] * (len(fmts) - len(meters))
+        for (_, fmt), (_, buf), meter in zip(fmts, bufs, meters, strict=True):
             f = fmt[0]
             a = np.frombuffer(bytes(buf[0]), _DTYPES[f["channel_datatype"]])
-            out.append(a.reshape(f["height"], f["width"]))
+            out.append(a.reshape(f["height"], f["width"]) / float(meter))
         return out
 
 

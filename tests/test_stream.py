@@ -7,6 +7,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 
@@ -26,6 +27,7 @@ from online.stream import (
 )
 from rig.errors import ConfigError
 from tests.rrd import read_rrd
+from tests.waiting import wait_until
 
 
 def _free_port() -> int:
@@ -87,9 +89,11 @@ def test_bad_sink_and_url_are_config_errors():
 # -- save sink -----------------------------------------------------------------------------
 def test_saved_recording_holds_entities_values_and_blueprint(tmp_path):
     path = tmp_path / "s.rrd"
-    s = RerunStream(StreamConfig(sink="save", path=str(path), queue_size=16)).start()
+    s = RerunStream(StreamConfig(sink="save", path=str(path), queue_size=16, rate_hz=0,
+                                 side_every_s=0, depth_every_s=0)).start()
     for i in range(3):
         s.submit(_frame(i))
+        assert wait_until(lambda i=i: s.logged == i + 1)  # a newer view frame would replace it
     s.close()
     assert s.logged == 3 and s.dropped == 0
     rec = read_rrd(path)
@@ -101,6 +105,9 @@ def test_saved_recording_holds_entities_values_and_blueprint(tmp_path):
     depth = rec.depth_images("/world/camera/depth")
     np.testing.assert_allclose(depth[0], np.full((12, 16), 100.0 * 0.04 / 8.0), rtol=1e-6)
     assert rec.has_blueprint
+    # colour images travel as JPEG
+    assert all(b[:2] == b"\xff\xd8" for b in rec.encoded_images("/disparity"))
+    assert len(rec.encoded_images("/rig/center")) == 3
 
 
 # -- bounded queue ---------------------------------------------------------------------------
@@ -116,10 +123,10 @@ def test_slow_viewer_drops_frames_and_never_blocks_the_caller(tmp_path, monkeypa
     monkeypatch.setattr(s, "_log_frame", slow)
     s.start()
     results = [s.submit(_frame(i)) for i in range(20)]  # returns at once though nothing logs
-    assert s.dropped_queue >= 17 and results.count(False) == s.dropped_queue
+    assert results.count(False) >= 18 and s.superseded == results.count(False)
     gate.set()
     s.close()
-    assert s.logged + s.dropped_queue == 20
+    assert s.dropped_queue >= 17  # superseded views, and their values beyond the scalar queue
     # the newest frames survived, the oldest were dropped
     assert 19 in read_rrd(tmp_path / "slow.rrd").scalars("/eval/epe").keys() or s.logged < 2
 
@@ -163,7 +170,7 @@ def _wait(cond, timeout=10.0) -> bool:
 def test_viewer_absent_then_present_then_gone_then_back():
     port = _free_port()
     url = f"rerun+http://127.0.0.1:{port}/proxy"
-    s = RerunStream(StreamConfig(sink="connect", url=url, probe_interval_s=0.1)).start()
+    s = RerunStream(StreamConfig(sink="connect", url=url, probe_interval_s=0.1, rate_hz=0)).start()
     step = 0
 
     def feed(n: int) -> None:
@@ -174,7 +181,7 @@ def test_viewer_absent_then_present_then_gone_then_back():
             time.sleep(0.03)
 
     feed(10)  # nobody listens: dropped, counted
-    assert s.dropped_offline >= 5 and s.connects == 0
+    assert s.dropped_offline >= 1 and s.connects == 0 and s.logged == 0
     viewer = _start_viewer(port)
     try:
         assert _wait(lambda: (feed(1), s.connects == 1)[1])
@@ -233,3 +240,73 @@ def _listening_ports() -> dict[int, set[str]]:
                 ip = ".".join(str(int(addr[i:i + 2], 16)) for i in (6, 4, 2, 0))
             out.setdefault(int(port, 16), set()).add(ip)
     return out
+
+
+# -- newest view, rate, size, and a recording that survives the stop --------------------------
+def test_view_frames_keep_only_the_newest_and_scalars_queue(tmp_path, monkeypatch):
+    s = RerunStream(StreamConfig(sink="save", path=str(tmp_path / "v.rrd"), rate_hz=0))
+    gate = threading.Event()
+    real = s._log_frame
+    monkeypatch.setattr(s, "_log_frame", lambda f: (gate.wait(5), real(f)))
+    s.start()
+    for i in range(10):
+        s.submit(_frame(i))
+        s.submit(StreamFrame(step=i, scalars={"train/steps_per_s": float(i)}))
+    gate.set()
+    s.close()
+    rec = read_rrd(tmp_path / "v.rrd")
+    # at most the frame taken before the gate and the newest one: never a backlog of views
+    assert len(rec.encoded_images("/rig/center")) <= 2 and s.superseded >= 8
+    assert 9 in rec.scalars("/eval/epe")  # the newest view was shown
+
+
+def test_rate_and_cadence_bound_what_a_long_run_logs(tmp_path):
+    cfg = StreamConfig(sink="save", path=str(tmp_path / "r.rrd"), rate_hz=1000.0,
+                       side_every_s=3600, depth_every_s=3600)
+    s = RerunStream(cfg).start()
+    for i in range(5):
+        s.submit(_frame(i))
+        assert wait_until(lambda i=i: s.logged == i + 1)
+    s.close()
+    rec = read_rrd(tmp_path / "r.rrd")
+    assert len(rec.encoded_images("/rig/center")) == 5
+    assert len(rec.encoded_images("/rig/left")) == 1  # side views: once per side_every_s
+    assert len(rec.depth_images("/world/camera/depth")) == 1  # depth + points: once per depth_every_s
+
+
+_STOP_SCRIPT = """
+import os, signal, sys, time
+import numpy as np
+from online.stream import RerunStream, StreamConfig, StreamFrame
+from rig.app.signals import GracefulStop
+with GracefulStop() as stop:
+    s = RerunStream(StreamConfig(sink="save", path=sys.argv[1], rate_hz=0)).start()
+    img = np.zeros((24, 32, 3), np.uint8)
+    for i in range(50):
+        s.submit(StreamFrame(step=i, images={"center": img}, scalars={"loss/total": 1.0}))
+        time.sleep(0.01)
+    print("ready", flush=True)
+    stop.event.wait(30)
+    if sys.argv[2] == "twice":
+        time.sleep(30)  # the second signal exits from the handler
+    s.close()
+"""
+
+
+@pytest.mark.parametrize("signals", [("SIGTERM",), ("SIGINT", "SIGINT")])
+def test_recording_verifies_after_sigterm_and_after_a_second_sigint(tmp_path, signals):
+    exe = rerun_executable()
+    if exe is None:
+        pytest.skip("no rerun CLI")
+    path = tmp_path / "stop.rrd"
+    p = subprocess.Popen([sys.executable, "-c", _STOP_SCRIPT, str(path),
+                          "twice" if len(signals) == 2 else "once"],
+                         stdout=subprocess.PIPE, text=True, cwd=os.getcwd())
+    assert p.stdout.readline().strip() == "ready"
+    for name in signals:
+        p.send_signal(getattr(signal, name))
+        time.sleep(0.2)
+    assert p.wait(30) == (130 if len(signals) == 2 else 0)
+    out = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert read_rrd(path).scalars("/loss/total")

@@ -11,6 +11,8 @@ import os
 import signal
 import threading
 
+from rig.exithooks import run_exit_hooks
+
 log = logging.getLogger("rigd.app.signals")
 
 HANDLED = (signal.SIGTERM, signal.SIGINT)
@@ -34,6 +36,7 @@ class GracefulStop:
         name = signal.Signals(signum).name
         if self.event.is_set():
             log.warning("second %s: exiting now", name)
+            run_exit_hooks()  # e.g. close the Rerun recording (rig.exithooks)
             os._exit(self._exit_code_second)
         self.signal_name = name
         log.info("%s received: finishing the current step, then stopping (send again to exit now)", name)
