@@ -241,6 +241,14 @@ def read_scene(path: str | Path) -> Multiview:
     gt = None
     if meta.get("has_gt") and (path / GT_NAME).is_file():
         gt = decode_disparity(_read_gray(path / GT_NAME, cv2.IMREAD_UNCHANGED))
+    sizes = {v: im.shape[:2] for v, im in images.items()}
+    if len(set(sizes.values())) != 1:
+        raise DataError(f"scene {str(path)!r}: expected one size for all views, found {sizes}; "
+                        "the scene is corrupt")
+    size = next(iter(sizes.values()))
+    if gt is not None and gt.shape[:2] != size:
+        raise DataError(f"scene {str(path)!r}: expected ground truth {GT_NAME} of the views' size "
+                        f"{size[0]}×{size[1]}, found {gt.shape[0]}×{gt.shape[1]}; the scene is corrupt")
     occ = {
         v: _read_gray(path / f"occlusion_{v}.png", cv2.IMREAD_GRAYSCALE) > 127
         for v in meta.get("occlusion_views", [])
@@ -282,6 +290,21 @@ def _check_meta(meta, meta_path: Path) -> None:
     if unknown:
         raise DataError(f"scene metadata {str(meta_path)!r}: expected a position for every view, "
                         f"found none for {unknown}; the scene is corrupt")
+
+
+def screen_scenes(paths: list[Path], log=None) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """Read every scene once: (the good ones, [(bad one, why)]). A command reading a folder
+    skips the bad ones with one counted warning each, instead of stopping at the first."""
+    good, bad = [], []
+    for p in paths:
+        try:
+            read_scene(p)
+            good.append(p)
+        except DataError as e:
+            bad.append((p, str(e)))
+            if log is not None:
+                log.warning("skipping bad scene %d: %s", len(bad), e)
+    return good, bad
 
 
 def _read_paper_scene(path: Path) -> Multiview:

@@ -8,6 +8,7 @@ stdout, JSON to ``--json``.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -21,9 +22,12 @@ from online.network import match
 from online.sgbm import sgbm_disparity
 from online.trainer import resolve_device
 from rig.app.commands.args import add_device_arg, apply_threads
+from rig.app.scenes import good_scenes
 from rig.errors import DataError
 from rig.paths import check_output_file
 from rig.views import reference_view
+
+log = logging.getLogger("rigd.app.commands.eval")
 
 
 def add_parser(subparsers) -> None:
@@ -66,7 +70,8 @@ def run(args) -> int:
     method = "sgbm" if args.method == "sgbm" else "net"
     if args.json:
         check_output_file(args.json, "--json")  # before the evaluation, not after it
-    ds = SceneDataset(args.data)
+    scenes, bad = good_scenes(args.data)  # bad ones skipped with a counted warning
+    ds = SceneDataset(scenes)
     net, ckpt, device = None, None, resolve_device(args.device)
     if method == "net":
         ckpt = resolve_checkpoint(args.checkpoint)
@@ -74,14 +79,22 @@ def run(args) -> int:
     max_disp = args.max_disp or (net.preset.max_disp if net is not None else 64)
     rows: list[tuple[str, dict]] = []
     for i in range(len(ds)):
-        item = ds[i]
         name = Path(ds.scene_name(i)).name
+        try:
+            item = ds[i]
+        except DataError as e:  # one bad scene costs that scene, not the evaluation
+            bad += 1
+            log.warning("skipping bad scene %d: %s", bad, e)
+            continue
         if "disparity" not in item or not (item["disparity"] > 0).any():
             print(f"skipping {name}: no ground truth")
             continue
         side = reference_view(item["images"])
         c, s = item["images"]["center"], item["images"][side]
         t0 = time.perf_counter()
+        if method == "sgbm" and c.shape[-1] <= max_disp:
+            raise DataError(f"scene {name}: {c.shape[-1]} px wide, StereoSGBM needs images wider "
+                            f"than its max disparity {max_disp}; pass a smaller --max-disp")
         if method == "sgbm":
             pred = sgbm_disparity(_to_rgb_u8(c), _to_rgb_u8(s), max_disp)
         else:
@@ -96,14 +109,17 @@ def run(args) -> int:
         rows.append((name, m))
     if not rows:
         raise DataError(f"--data {args.data}: expected scenes with ground truth (disparity.png), "
-                        f"found none; evaluate on sim or data-set scenes")
+                        f"found none{f' readable ({bad} bad)' if bad else ''}; evaluate on sim or "
+                        "data-set scenes")
     mean = mean_metrics([m for _, m in rows])
     mean["time_s"] = float(np.mean([m["time_s"] for _, m in rows]))
     print(f"method {method}" + (f"  checkpoint {ckpt}" if ckpt else "") + f"  max disp {max_disp}")
     print(format_table(rows, mean))
+    if bad:
+        print(f"{len(rows)} scene(s) evaluated, {bad} bad scene(s) skipped (see the warnings)")
     if args.json:
         out = {"method": method, "checkpoint": str(ckpt) if ckpt else None, "max_disp": max_disp,
-               "scenes": [{"scene": n, **m} for n, m in rows], "mean": mean}
+               "scenes": [{"scene": n, **m} for n, m in rows], "mean": mean, "bad_scenes": bad}
         try:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps(out, indent=2, allow_nan=True))

@@ -132,7 +132,10 @@ def format_summary(result: dict) -> str:
         f"{result.get('end_step')} ({result.get('skipped_steps', 0)} skipped, "
         f"{result.get('rollbacks', 0)} rollback(s)); stopped: {result.get('stop_reason')}",
         f"  {result.get('started_from', '')}",
-        f"  capture errors {int(result.get('capture_errors', 0))}, source reopens "
+        f"  capture errors {int(result.get('capture_errors', 0))}, "
+        + (f"bad scenes skipped {int(result['source_bad_scenes'])}, "
+           if result.get("source_bad_scenes") else "")
+        + f"source reopens "
         f"{int(result.get('source_reopens', 0))}, stream frames dropped "
         f"{int(result.get('stream_dropped_queue', 0) + result.get('stream_dropped_offline', 0))}"
         f" of {int(result.get('stream_submitted', 0))}",

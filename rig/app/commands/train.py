@@ -27,6 +27,7 @@ from online.multiscopic import MODES, LossConfig
 from online.network import PRESETS
 from online.trainer import TrainConfig, Trainer, init_distributed
 from rig.app.commands.args import add_device_arg, apply_threads
+from rig.app.scenes import good_scenes
 from rig.errors import ConfigError, DataError
 from rig.paths import check_output_dir
 
@@ -117,7 +118,8 @@ def run(args) -> int:
                       amp=not args.no_amp, cpu_bf16=not args.no_amp)
     out = check_output_dir(args.out, "--out")  # before minutes of training, not after
     last = out / "last.pt"
-    ds = SceneDataset(args.data, crop=cfg.crop)
+    scenes, _ = good_scenes(args.data)  # bad ones skipped, counted, before any worker starts
+    ds = SceneDataset(scenes, crop=cfg.crop)
     _check_crop(ds, cfg.crop)
     trainer = Trainer(cfg, device=device)
     if args.resume is not None:
