@@ -140,7 +140,7 @@ def proxy_quality(scenes: list[Multiview], ps: list[ProxiedScene]) -> dict:
 
 
 def evaluate(name: str, scenes: list[Multiview], weights: Path, adapt_cfg: AdaptConfig | None,
-             lr: float, w_proxy: float) -> dict:
+             lr: float, w_proxy: float, ablate: bool = False) -> dict:
     t0 = time.monotonic()
     res: dict = {"set": name, "n_scenes": len(scenes)}
     res["sgbm"] = score_set(sgbm_predict, scenes)
@@ -149,7 +149,8 @@ def evaluate(name: str, scenes: list[Multiview], weights: Path, adapt_cfg: Adapt
     if adapt_cfg is not None:
         ps = proxied(scenes)
         res["proxy"] = proxy_quality(scenes, ps)
-        for label, wp in (("adapted", w_proxy), ("adapted_paper_loss", 0.0)):
+        variants = [("adapted", w_proxy)] + ([("adapted_paper_loss", 0.0)] if ablate else [])
+        for label, wp in variants:
             tr = trainer_from(weights, wp, lr)
             rep = adapt(tr, ps, adapt_cfg)
             res[label] = score_set(lambda mv, tr=tr: net_predict(tr, mv), scenes)
@@ -216,19 +217,25 @@ def run(quick: bool = False, weights: Path = DEFAULT_WEIGHTS, lr: float = 1e-4,
         w_proxy: float = 0.2, threads: int = 1) -> dict:
     torch.set_num_threads(threads)
     n_sim = 2 if quick else 8
-    steps = 2 if quick else 200
-    acfg = AdaptConfig(steps=steps, batch=2, crop=(128, 256))
+    size = (320, 240) if quick else (640, 480)
+    # the budget (≤ 200 steps on the nine Middlebury scenes together) with the paper-loss
+    # ablation there; half of it on the other sets (CPU time)
+    acfg = AdaptConfig(steps=2 if quick else 200, batch=2, crop=(128, 256))
+    short = replace(acfg, steps=2 if quick else 100)
     results = []
-    sets = [("sim (seed 4242)", lambda: sim_set(SIM_SEED, n_sim, False, (320, 240) if quick else (640, 480)), None),
-            ("hard sim (seed 4243)", lambda: sim_set(HARD_SEED, n_sim, True, (320, 240) if quick else (640, 480)), acfg)]
+    sets = [("sim (seed 4242)", lambda: sim_set(SIM_SEED, n_sim, False, size), None, False),
+            ("hard sim (seed 4243)", lambda: sim_set(HARD_SEED, n_sim, True, size), short, False)]
     data = shared_data()
     if data is not None:
-        sets.append(("Middlebury triplets", lambda: middlebury_set(data, 2 if quick else 0), acfg))
-        sets.append(("KITTI 2015 (half size)", lambda: kitti_set(data, 1 if quick else 0), acfg))
-    for name, make, ac in sets:
-        results.append(evaluate(name, make(), Path(weights), ac, lr, w_proxy))
+        sets.append(("Middlebury triplets", lambda: middlebury_set(data, 2 if quick else 0),
+                     acfg, True))
+        sets.append(("KITTI 2015 (half size)", lambda: kitti_set(data, 1 if quick else 0),
+                     short, False))
+    for name, make, ac, ablate in sets:
+        results.append(evaluate(name, make(), Path(weights), ac, lr, w_proxy, ablate))
     return {"results": results, "weights": str(weights), "lr": lr, "w_proxy": w_proxy,
-            "adapt": {"steps": acfg.steps, "batch": acfg.batch, "crop": list(acfg.crop)},
+            "adapt": {"steps": acfg.steps, "steps_other_sets": short.steps, "batch": acfg.batch,
+                      "crop": list(acfg.crop)},
             "date": time.strftime("%Y-%m-%d %H:%M")}
 
 
