@@ -38,6 +38,29 @@ def test_finetunes_on_recorded_scenes(tmp_path):
     assert d.buffer.views == ["left", "center", "right"] and (d.buffer.height, d.buffer.width) == (64, 128)
 
 
+def test_a_one_scene_folder_adapts_with_held_back_loss_and_proxies(tmp_path, caplog):
+    # a folder with ONE scene waited forever at "buffer 1/64" (min_scenes 2, and the replayed
+    # scene is a near-duplicate of itself)
+    data = tmp_path / "one"
+    _record(data, 1)
+    cfg = load_rig(tiny_rig(tmp_path))
+    d = Daemon(cfg, DaemonOptions(data_dir=str(data), steps=3), notifier=Notifier(None))
+    with caplog.at_level("INFO", logger="rigd"):
+        assert d.run(threading.Event()) == 0
+    r = d.result
+    assert r["steps_run"] == 3
+    hb = r["heldback_loss"]
+    assert set(hb) == {"before", "after"} and hb["before"] > 0
+    # the end rolls back exactly when the held-back loss rose
+    assert r["rolled_back_at_end"] == (hb["after"] > hb["before"])
+    # the start-up line names the real source; the proxies were computed into the buffer
+    assert any(f"1 recorded scene(s) in {data}" in m for m in caplog.messages)
+    batch = d.buffer.recent(1)
+    assert batch.proxy is not None and batch.proxy_keep.any()
+    summary = cmd.format_summary(r)
+    assert "held-back photometric loss" in summary
+
+
 def test_raw_recordings_and_empty_folders_are_clear_errors(tmp_path):
     raw = tmp_path / "raw"
     _record(raw, 1, output="raw")

@@ -138,10 +138,15 @@ class Daemon:
             )
         h, w = self._working_size(first)
         first = resize_multiview(first, h, w)
+        n_recorded = len(source.paths) if self.opts.data_dir else None
         self.buffer = RingBuffer(
             self.cfg.buffer_capacity, first.views, h, w,
             with_gt=first.gt_disparity is not None, min_change=self.opts.min_change,
-            holdout_every=self.opts.holdout_every,
+            # a recorded set smaller than the hold-back period trains on all of its scenes
+            holdout_every=(self.opts.holdout_every
+                           if n_recorded is None or n_recorded >= 2 * self.opts.holdout_every
+                           else 0),
+            annotate=_proxy_annotator(fc.train),
         )
         log.info(self.buffer.describe())
         self.buffer.push(first)
@@ -159,6 +164,13 @@ class Daemon:
         scfg.max_disp = float(trainer.net.preset.max_disp)
         self.stream = RerunStream(scfg).start()
         lcfg = replace(fc.loop, checkpoint_dir=str(ckdir), max_steps=self.opts.steps)
+        if n_recorded is not None:
+            # a folder of N scenes never holds more than N distinct ones (a one-scene folder
+            # waited forever for a second); adapting a deployment set offline keeps the start
+            # weights when it made the held-back loss worse
+            lcfg = replace(lcfg, min_scenes=min(lcfg.min_scenes, n_recorded),
+                           n_eval_scenes=min(lcfg.n_eval_scenes, n_recorded),
+                           rollback_at_end=True)
         device = trainer.device
 
         def reference():
@@ -188,8 +200,7 @@ class Daemon:
         self.loop.start()
         self.notifier.ready(self._status_line())
         t0 = time.monotonic()  # --duration counts from here: fine-tuning time, not start-up
-        log.info("ready: fine-tuning on %s (%s)", self.cfg.name,
-                 "recorded scenes" if self.opts.data_dir else self.cfg.kind)
+        log.info("ready: fine-tuning on %s", self._source_name())
         wd = self.notifier.watchdog_interval_s
         next_status = next_log = next_wd = time.monotonic()
         while True:
@@ -282,6 +293,13 @@ class Daemon:
         failed = any(x.failed is not None for x in (self.loop, self.pipeline, self.stream))
         return 1 if failed or not ok else 0
 
+    def _source_name(self) -> str:
+        """What the run trains on, for its start-up line."""
+        if self.opts.data_dir:
+            n = len(getattr(self.pipeline.source, "paths", ()))
+            return f"{n} recorded scene(s) in {self.opts.data_dir}"
+        return f"{self.cfg.name} ({self.cfg.kind})"
+
     # -- reporting -----------------------------------------------------------------------------
     def _record(self, mv: Multiview) -> None:
         """``--record``: write the scene; a failed write (a full disk) stops the recording, once,
@@ -334,6 +352,25 @@ class Daemon:
             "buffer/fill": b["buffer_fill"],
         }
         self.stream.submit(StreamFrame(step=self.loop.trainer.step_count, scalars=scalars))
+
+
+def _proxy_annotator(tcfg):
+    """The ring buffer's per-scene labels: the multiscopic SGBM proxy (online/proxy.py) at the
+    network's disparity range, computed once per stored scene; None when the loss does not use
+    it (``finetune.loss.w_proxy: 0``, the paper's loss). A rig with one side view gets its
+    pair's left–right-checked map."""
+    if tcfg.loss.w_proxy <= 0:
+        return None
+    from online.proxy import ProxyConfig, multiscopic_proxy
+
+    cfg = ProxyConfig(max_disp=tcfg.net_preset().max_disp)
+
+    def annotate(mv: Multiview):
+        views = [v for v in ("left", "center", "right") if v in mv.images]
+        return multiscopic_proxy({v: mv.images[v] for v in views},
+                                 {v: float(mv.scale(v)) for v in views if v != "center"}, cfg)
+
+    return annotate
 
 
 def _hard_exit(bound: float) -> None:

@@ -140,6 +140,12 @@ def format_summary(result: dict) -> str:
         f"{int(result.get('stream_dropped_queue', 0) + result.get('stream_dropped_offline', 0))}"
         f" of {int(result.get('stream_submitted', 0))}",
     ]
+    hb = result.get("heldback_loss") or {}
+    if "before" in hb and "after" in hb:
+        verdict = ("worse: rolled back to the start weights" if result.get("rolled_back_at_end")
+                   else "kept")
+        lines.append(f"  held-back photometric loss {hb['before']:.4f} → {hb['after']:.4f} "
+                     f"({verdict})")
     if "recorded" in result:
         lines.append(f"  recorded {result['recorded']} scene(s)"
                      + (f"; recording stopped: {result['recording_stopped']}"
