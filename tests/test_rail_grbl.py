@@ -9,7 +9,7 @@ import threading
 import pytest
 import serial
 
-from capture.rail.base import RailConfig, RailError
+from capture.rail.base import RailConfig, RailError, RailLocked
 from capture.rail.grbl import GrblRail, describe_alarm, describe_error, parse_status
 from rig.errors import ConfigError
 from tests.mocks.grbl_sim import GrblSim
@@ -85,8 +85,30 @@ def test_soft_limits_checked_before_sending(sim):
     assert sim.moves == []
 
 
-def test_alarm_on_boot_is_unlocked_and_position_unknown():
+def test_alarm_on_boot_is_never_unlocked_behind_the_users_back():
     with GrblSim(alarm_on_boot=True) as sim, rail_for(sim) as rail:
+        assert "$X" not in sim.received and not rail.position_known
+        with pytest.raises(RailLocked, match=r"home the rail \(`rigd rail home`\) or unlock it "
+                                             r"\(`rigd rail unlock`\) if you know where it is"):
+            rail.move_to(10.0)
+        assert sim.moves == []
+        rail.unlock()  # the user's explicit choice
+        rail.move_to(10.0)
+        assert sim.moves
+
+
+def test_rail_move_on_a_rail_in_alarm_refuses_in_one_line(capsys):
+    from rig.app.cli import main
+
+    with GrblSim(alarm_on_boot=True) as sim:
+        assert main(["rail", "move", "20", "--port", sim.port]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "if you know where it is" in err, err
+        assert "$X" not in sim.received and sim.moves == []
+
+
+def test_alarm_on_boot_is_unlocked_when_the_rig_file_opts_in():
+    with GrblSim(alarm_on_boot=True) as sim, rail_for(sim, unlock_on_start=True) as rail:
         assert "$X" in sim.received and sim.state == "Idle"
         assert not rail.position_known
         rail.move_to(10.0)

@@ -39,11 +39,25 @@ class RailConfig:
         check=(lambda v: len(v) == 2 and v[0] < v[1], "[min, max] with min < max"),
         factory=lambda: [0.0, 300.0])
     home_on_start: bool = False
+    # A controller that boots in alarm is left locked (moves refuse: home or unlock first)
+    # unless this says the carriage is known to be where GRBL thinks: then `$X` at start-up.
+    unlock_on_start: bool = False
     timeout_s: float = setting(30.0, POSITIVE)
 
 
 class RailError(DeviceError):
     """The rail controller refused, faulted, timed out or vanished; the message says what to do."""
+
+
+class RailLocked(RailError):
+    """The controller is in alarm with the position unknown: a person must home or unlock it.
+    Retrying (reopening) does not help, so the daemon does not."""
+
+    retryable = False
+
+
+LOCKED_FIX = ("home the rail (`rigd rail home`) or unlock it (`rigd rail unlock`) if you know "
+              "where it is")
 
 
 @dataclass

@@ -20,7 +20,7 @@ from typing import Any
 
 import serial
 
-from capture.rail.base import Rail, RailConfig, RailError, RailState
+from capture.rail.base import LOCKED_FIX, Rail, RailConfig, RailError, RailLocked, RailState
 from rig.errors import ConfigError
 
 log = logging.getLogger("rigd.capture.rail.grbl")
@@ -158,6 +158,7 @@ class GrblRail(Rail):
         self._last_status: dict[str, Any] | None = None
         self._wco = [0.0, 0.0, 0.0]
         self._alarm: int | None = None
+        self._locked = False  # booted in alarm and left so (moves refuse): see open()
         self._dead: str | None = None
         self._known = False
         self._expect_reset = False
@@ -369,6 +370,7 @@ class GrblRail(Rail):
             raise ConfigError(f"rail.port {port!r}: not a usable port or URL ({e})") from None
         self._ser = ser
         self._dead = None
+        self._locked = False
         self._running = True
         # An Arduino resets when the port opens (DTR) and prints the banner; that reset is ours.
         self._expect_reset = True
@@ -399,7 +401,14 @@ class GrblRail(Rail):
             if self.cfg.home_on_start:
                 self.home()
             elif st["state"].startswith("Alarm") or self._alarm is not None:
-                log.warning("rail %s: controller in alarm; unlocking without homing, position unknown", port)
+                if not self.cfg.unlock_on_start:
+                    # Never unlocked behind the user's back: on a real rail a move from an
+                    # unknown position can run into an end stop. Moves refuse until then.
+                    self._locked = True
+                    log.debug("rail %s: controller in alarm, position unknown; %s", port, LOCKED_FIX)
+                    return
+                log.warning("rail %s: controller in alarm; unlocking without homing "
+                            "(rail.unlock_on_start), position unknown", port)
                 self.unlock()
             self._send_modal()
         except BaseException:
@@ -423,15 +432,22 @@ class GrblRail(Rail):
         self.command("G21 G90")  # millimetres, absolute
         self._modal_sent = True
 
+    @property
+    def locked(self) -> bool:
+        """In alarm since power-up and left so: moves refuse until homed or unlocked."""
+        return self._locked
+
     def unlock(self) -> None:
         """``$X``: clear the alarm lock without homing; the position stays unknown."""
         self.command("$X")
         self._alarm = None
+        self._locked = False
 
     def home(self) -> None:
         # GRBL answers $H only when the cycle is over, so it gets the move timeout.
         self.command("$H", timeout_s=self.cfg.timeout_s)
         self._alarm = None
+        self._locked = False
         self._known = True
         self._modal_sent = False
         self.query_status()
@@ -439,6 +455,9 @@ class GrblRail(Rail):
     def move_to(self, mm: float, timeout_s: float | None = None) -> float:
         self.check_target(mm)
         self._check_alive()
+        if self._locked:
+            raise RailLocked(f"rail {self.cfg.port}: controller in alarm since power-up, position "
+                             f"unknown; {LOCKED_FIX}, then move again")
         if self._alarm is not None:
             raise RailError(
                 f"rail {self.cfg.port}: controller in {describe_alarm(self._alarm)}; "

@@ -24,6 +24,7 @@ rail:
   settle_s: 0.3
   soft_limits_mm: [0.0, 300.0]
   home_on_start: false
+  unlock_on_start: false        # true: `$X` a controller that boots in alarm (only if you know where the carriage is)
   timeout_s: 30
 calibration: null
 rectify:

@@ -72,7 +72,7 @@ def run(args: argparse.Namespace, **rail_kwargs) -> int:
         if args.action == "home":
             rail.home()
         elif args.action == "move":
-            if not rail.position_known:
+            if not rail.position_known and not getattr(rail, "locked", False):
                 log.warning("rail position is not referenced (not homed): moving relative to where it "
                             "was switched on; `rigd rail home` references it")
             x = rail.move_to(args.mm)
