@@ -25,6 +25,7 @@ from online.checkpoint import (
 from online.data import SceneDataset, collate
 from online.multiscopic import MODES, LossConfig
 from online.network import PRESETS
+from online.proxy import ProxyConfig
 from online.trainer import TrainConfig, Trainer, init_distributed
 from rig.app.commands.args import add_device_arg, apply_threads
 from rig.app.scenes import good_scenes
@@ -49,6 +50,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--crop", type=int, nargs=2, default=(256, 512), metavar=("H", "W"))
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--mode", default="full", choices=MODES, help="loss ablation row")
+    p.add_argument("--proxy-weight", type=float, default=None, metavar="W",
+                   help="weight of the multiscopic SGBM proxy term (default: the loss config's, "
+                        "0.2; 0 = the paper's loss exactly; proxies are computed once per scene)")
     p.add_argument("--out", default="runs/train", help="folder for checkpoints (last.pt)")
     start = p.add_mutually_exclusive_group()
     start.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
@@ -103,6 +107,14 @@ def _check_crop(ds: SceneDataset, crop: tuple[int, int]) -> None:
     ds[0]  # the first scene in this process: a one-line DataError for any layout
 
 
+def _loss_config(args) -> LossConfig:
+    if args.proxy_weight is not None and args.proxy_weight < 0:
+        raise ConfigError(f"--proxy-weight: expected ≥ 0, got {args.proxy_weight}")
+    if args.proxy_weight is None:
+        return LossConfig(mode=args.mode)
+    return LossConfig(mode=args.mode, w_proxy=args.proxy_weight)
+
+
 def run(args) -> int:
     apply_threads(args)
     if args.steps < 1 or args.batch < 1 or args.checkpoint_every < 1 or args.log_every < 1:
@@ -114,12 +126,13 @@ def run(args) -> int:
     if device is None and torch.cuda.is_available():
         device = f"cuda:{torch.cuda.current_device()}"
     cfg = TrainConfig(preset=args.preset, max_disp=args.max_disp, lr=args.lr, batch=args.batch,
-                      crop=tuple(args.crop), loss=LossConfig(mode=args.mode),
+                      crop=tuple(args.crop), loss=_loss_config(args),
                       amp=not args.no_amp, cpu_bf16=not args.no_amp)
     out = check_output_dir(args.out, "--out")  # before minutes of training, not after
     last = out / "last.pt"
     scenes, _ = good_scenes(args.data)  # bad ones skipped, counted, before any worker starts
-    ds = SceneDataset(scenes, crop=cfg.crop)
+    proxy = (ProxyConfig(max_disp=cfg.net_preset().max_disp) if cfg.loss.w_proxy > 0 else None)
+    ds = SceneDataset(scenes, crop=cfg.crop, proxy=proxy)
     _check_crop(ds, cfg.crop)
     trainer = Trainer(cfg, device=device)
     if args.resume is not None:
