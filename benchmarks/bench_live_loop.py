@@ -6,7 +6,8 @@ Baseline in the same run: the same trainer stepping on buffer samples with nothi
 capture and streaming cost the trainer on this machine.
 
 End-to-end latency: ``time.monotonic_ns()`` at grab of the scene shown → the streaming thread's
-log call for it (includes the wait for the next show step, inference, colour maps, point cloud).
+log call for it (includes the wait for the next show step, inference, colour maps, point cloud),
+p50 and p95. Recording size: .rrd bytes per minute of the run, and ``rerun rrd verify`` on it.
 
     python -m benchmarks.bench_live_loop [--quick] [--rig FILE] [--duration S]
 """
@@ -96,6 +97,8 @@ def live(cfg, duration_s: float) -> dict[str, float]:
             t0 = time.monotonic()
             d.run(threading.Event())
             wall = time.monotonic() - t0
+            rrd_bytes = (Path(tmp) / "b.rrd").stat().st_size
+            verify = _rrd_verify(Path(tmp) / "b.rrd")
     finally:
         RerunStream._log_frame = real
     r = d.result
@@ -108,9 +111,26 @@ def live(cfg, duration_s: float) -> dict[str, float]:
         "stream_frames": r["stream_logged"],
         "stream_dropped": r["stream_dropped_queue"] + r["stream_dropped_offline"],
         "e2e_median_s": statistics.median(latencies) if latencies else float("nan"),
+        "e2e_p95_s": float(np.percentile(latencies, 95)) if latencies else float("nan"),
         "e2e_max_s": max(latencies) if latencies else float("nan"),
         "n_latency": len(latencies),
+        "rrd_bytes": rrd_bytes,
+        "rrd_mb_per_min": rrd_bytes / 1e6 / (wall / 60.0),
+        "rrd_verify": verify,
     }
+
+
+def _rrd_verify(path: Path) -> str:
+    """``rerun rrd verify`` on the recording: 'ok', or the failure text (or 'no rerun CLI')."""
+    import subprocess
+
+    from online.stream import rerun_executable
+
+    exe = rerun_executable()
+    if exe is None:
+        return "no rerun CLI"
+    r = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True)
+    return "ok" if r.returncode == 0 else (r.stdout + r.stderr).strip()[-200:]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -130,14 +150,15 @@ def main(argv: list[str] | None = None) -> None:
     iso_rate = 1.0 / iso["step_s"]
     rows = [
         ["isolated trainer (baseline)", size, crop, cfg.finetune.train.batch, iso_rate, 1.0,
-         iso["infer_s"], "", ""],
+         iso["infer_s"], "", "", "", ""],
         ["live daemon (capture + stream)", size, crop, cfg.finetune.train.batch, lv["steps_per_s"],
-         lv["steps_per_s"] / iso_rate, "", lv["e2e_median_s"], lv["capture_fps"]],
+         lv["steps_per_s"] / iso_rate, "", lv["e2e_median_s"], lv["e2e_p95_s"],
+         lv["capture_fps"], lv["rrd_mb_per_min"]],
     ]
     report(
         "bench_live_loop_quick" if a.quick else "bench_live_loop",
         ["run", "image", "crop", "batch", "steps/s", "ratio vs isolated", "inference s",
-         "grab→log median s", "capture fps"],
+         "grab→log median s", "grab→log p95 s", "capture fps", ".rrd MB/min"],
         rows,
         extra={"quick": a.quick, "duration_s": duration, "isolated": iso, "live": lv,
                "torch_threads": cfg.finetune.loop.torch_threads},

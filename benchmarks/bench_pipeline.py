@@ -295,13 +295,16 @@ def main(argv: list[str] | None = None) -> None:
         rows.append([name, r["sets_per_s"], r["viewed_per_s"], r["cpu_ms_per_delivered_set"],
                      r["cpu_ms_per_delivered_set"] / floor, r["cores_in_use"],
                      r["skew_mean_ms"], r["skew_p95_ms"]])
-    report("bench_pipeline", ["case", "buffer sets/s", "viewer sets/s", "CPU ms/delivered set",
+    report("bench_pipeline" + (f"_busy{a.busy}" if a.busy else ""), ["case", "buffer sets/s", "viewer sets/s", "CPU ms/delivered set",
                               "CPU ratio to bare", "cores in use", "skew mean ms", "skew p95 ms"],
            rows,
            {"raw_size": list(RAW), "fps": FPS, "working_size": [W, H], "frames": n_frames,
             "busy_processes": a.busy, "bare": bare, "bare_before": bare_before,
             "bare_after": bare_after, "bare_reduced": reduced, "every_set": every,
-            "slow_consumer": slow})
+            "slow_consumer": slow,
+            # the keys make_results reads (the every-set case)
+            "pipeline": {"sets_per_s": every["sets_per_s"],
+                         "cpu_ms_per_set": {"process total": every["cpu_ms_per_delivered_set"]}}})
     for name, r in (("every set", every), ("slow consumer", slow)):
         print(f"{name}: grabbed {r['grabs_per_s_per_camera']:.1f}/s per camera, paired "
               f"{r['captured_per_s']:.1f} sets/s, decoded {r['decoded_sets_per_s']:.1f} sets/s; "

@@ -590,6 +590,10 @@ class OpenCVCamera(Camera):
                 self._pace_wait()
                 if self._stop.is_set():
                     break
+            if self._loop and self._at_end_of_recording():
+                self._handle_end()  # rewind before the grab: a looping replay keeps its rate
+                if self._cap is None:
+                    continue
             try:
                 ok = bool(self._cap.grab())
             except Exception as e:  # cv2.error from a vanished device
