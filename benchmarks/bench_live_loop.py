@@ -124,7 +124,7 @@ def _rrd_verify(path: Path) -> str:
     """``rerun rrd verify`` on the recording: 'ok', or the failure text (or 'no rerun CLI')."""
     import subprocess
 
-    from online.stream import rerun_executable
+    from online.rerun_server import rerun_executable
 
     exe = rerun_executable()
     if exe is None:

@@ -27,7 +27,9 @@ Sinks (``StreamConfig.sink``):
   data (camera model, blueprint), so a viewer that comes back gets the stream again;
 - ``serve``: launches the ``rerun`` CLI from the same wheel as a web viewer bound to
   ``bind`` (loopback unless configured: the SDK's own ``serve_grpc``/``serve_web_viewer`` bind
-  every interface in this version) and streams to it as ``connect`` does;
+  every interface in this version) and streams to it as ``connect`` does. The server is
+  :class:`online.rerun_server.RerunServer`: its own process group, gone with rigd (even after
+  ``kill -9``), and never a stale server found on the port;
 - ``none``: frames are counted and discarded.
 
 Entity tree (all under one recording; timelines ``step`` and ``capture_time``):
@@ -44,23 +46,18 @@ Entity tree (all under one recording; timelines ``step`` and ``capture_time``):
 from __future__ import annotations
 
 import logging
-import os
-import shutil
-import signal
-import socket
-import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 from urllib.parse import urlparse
 
 import cv2
 import numpy as np
 
+from online.rerun_server import RerunServer, port_open
 from rig.configfile import POSITIVE, setting
-from rig.errors import DEVICE_FAULTS, ConfigError, DeviceError
+from rig.errors import DEVICE_FAULTS, ConfigError
 from rig.exithooks import forget_exit_now, on_exit_now
 from rig.mailbox import Mailbox
 from rig.views import TRIPLET
@@ -178,37 +175,6 @@ def url_endpoint(url: str) -> tuple[str, int]:
     return p.hostname, p.port or 9876
 
 
-def port_open(host: str, port: int, timeout: float = 0.2) -> bool:
-    """True when a TCP connect to (host, port) succeeds within ``timeout`` s."""
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            return True
-    except OSError:
-        return False
-
-
-def is_loopback(host: str) -> bool:
-    return host in ("localhost", "::1") or host.startswith("127.")
-
-
-def rerun_executable() -> str | None:
-    """The viewer binary shipped in the rerun-sdk wheel (``rerun_cli/rerun``), else ``rerun`` on
-    PATH. The PATH entry is often a wrapper that starts the binary as a child process, which a
-    terminate() of the wrapper would orphan; the binary itself is stopped cleanly."""
-    override = os.environ.get("RERUN_CLI_PATH")
-    if override:
-        return override
-    try:
-        import rerun_cli
-
-        exe = Path(rerun_cli.__file__).parent / "rerun"
-        if exe.is_file():
-            return str(exe)
-    except ImportError:
-        pass
-    return shutil.which("rerun")
-
-
 def default_blueprint(views: tuple[str, ...] = TRIPLET):
     """The layout a viewer opens with: inputs and outputs on the left, 3D in the middle,
     time series on the right."""
@@ -259,7 +225,7 @@ class RerunStream:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._rec = None
-        self._viewer: subprocess.Popen | None = None
+        self._viewer: RerunServer | None = None
         self._connected = False
         self._last_probe = 0.0
         self._last_camera: tuple | None = None
@@ -383,7 +349,7 @@ class RerunStream:
             t.start()
             t.join(1.0 if self.cfg.sink != "save" else 5.0)
         if self._viewer is not None:
-            _stop_group(self._viewer)
+            self._viewer.close()
             self._viewer = None
 
     def abort(self, timeout_s: float = 1.0) -> None:
@@ -411,34 +377,8 @@ class RerunStream:
         return "127.0.0.1" if self.cfg.bind in ("0.0.0.0", "::", "") else self.cfg.bind
 
     def _launch_viewer(self) -> None:
-        exe = rerun_executable()
-        if exe is None:
-            raise DeviceError(
-                "rerun serve: the `rerun` command (from rerun-sdk) is not on PATH; "
-                "install rerun-sdk in this environment or use --rerun save FILE.rrd"
-            )
-        if not is_loopback(self.cfg.bind):
-            log.warning("rerun: serving on %s (not loopback) as configured", self.cfg.bind)
-        cmd = [
-            exe, "--serve-web", "--bind", self.cfg.bind, "--port", str(self.cfg.port),
-            "--web-viewer-port", str(self.cfg.web_port),
-        ]
-        env = dict(os.environ, RERUN_ANALYTICS="0")
-        # its own process group, so that stopping it also stops any child it starts
-        self._viewer = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            env=env, start_new_session=True,
-        )
-        deadline = time.monotonic() + 10.0
-        while not port_open(self._host, self._port):
-            if self._viewer.poll() is not None or time.monotonic() > deadline:
-                self._viewer.kill()
-                raise DeviceError(
-                    f"rerun serve: the web viewer did not start on {self.cfg.bind}:{self.cfg.port}"
-                    f" (exit {self._viewer.poll()}); is the port taken? set rerun.port"
-                )
-            time.sleep(0.1)
-        self.cfg.url = f"rerun+http://{self._host}:{self._port}/proxy"
+        self._viewer = RerunServer(self.cfg.bind, self.cfg.port, self.cfg.web_port).start()
+        self.cfg.url = self._viewer.url
         log.info(
             "rerun: web viewer at http://%s:%d/?url=%s", self._host, self.cfg.web_port,
             self.cfg.url.replace(":", "%3A").replace("/", "%2F").replace("+", "%2B"),
@@ -570,20 +510,6 @@ class RerunStream:
         self.last_log_ns = time.monotonic_ns()
         if f.grab_ns is not None and f.images:
             self.last_latency_s = (self.last_log_ns - f.grab_ns) / 1e9
-
-
-def _stop_group(p: subprocess.Popen) -> None:
-    """SIGTERM the viewer's process group, SIGKILL it after 2 s."""
-    for sig, wait in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
-        try:
-            os.killpg(p.pid, sig)
-        except ProcessLookupError:
-            break
-        try:
-            p.wait(wait)
-            break
-        except subprocess.TimeoutExpired:
-            continue
 
 
 def _quiet_disconnect(rec) -> None:

@@ -10,6 +10,7 @@ worker) would carry it.
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import uuid
@@ -118,6 +119,24 @@ def test_finetune_rerun_save_unwritable(tmp_path):
     line = careless(tmp_path, "finetune", "--live", "--steps", "1", "--rerun", "save",
                     "afile/x.rrd")
     assert "--rerun save" in line
+
+
+def test_finetune_rerun_serve_onto_a_stale_server(tmp_path):
+    """A server already on the viewer port (a stale one from a killed run) is reported by pid
+    and port before anything starts, never silently reused."""
+    from online.rerun_server import rerun_executable
+
+    if rerun_executable() is None:
+        pytest.skip("no rerun CLI installed")
+    with socket.socket() as stale:
+        stale.bind(("127.0.0.1", 0))
+        stale.listen()
+        port = stale.getsockname()[1]
+        (tmp_path / "rig.yaml").write_text(f"kind: sim\nrerun: {{port: {port}}}\n")
+        line = careless(tmp_path, "finetune", "--live", "--steps", "1", "--rig", "rig.yaml",
+                        "--rerun", "serve")
+    assert f"port 127.0.0.1:{port} is already taken by pid {os.getpid()}" in line, line
+    assert f"kill {os.getpid()}" in line
 
 
 def test_finetune_checkpoint_dir_unwritable(tmp_path):

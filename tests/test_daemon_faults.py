@@ -18,7 +18,8 @@ from capture.pipeline import Mailbox, Pipeline
 from capture.recorder import find_scenes, read_scene
 from capture.sim_source import SimSource
 from capture.source import RigSource
-from online.stream import StreamConfig, port_open, rerun_executable
+from online.rerun_server import port_open, rerun_executable
+from online.stream import StreamConfig
 from rig.app.config import load_rig
 from rig.app.daemon import Daemon, DaemonOptions
 from rig.app.sdnotify import Notifier

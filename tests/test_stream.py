@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 
+from online.rerun_server import port_open, rerun_executable
 from online.stream import (
     RerunStream,
     StreamConfig,
@@ -21,8 +22,6 @@ from online.stream import (
     colorize,
     depth_from_disparity,
     point_cloud,
-    port_open,
-    rerun_executable,
     url_endpoint,
 )
 from rig.errors import ConfigError

@@ -119,6 +119,10 @@ def preflight(args: argparse.Namespace, cfg, stream) -> None:
         check_input_file(args.checkpoint, "--checkpoint", "a checkpoint file saved by rigd")
     if stream.sink == "save":
         check_output_file(stream.path, "--rerun save" if args.rerun else "rerun.path")
+    if stream.sink == "serve":  # the binary, and no stale server on the ports
+        from online.rerun_server import RerunServer
+
+        RerunServer(stream.bind, stream.port, stream.web_port).check()
     if args.record:
         check_output_dir(args.record, "--record")
     if args.summary_json:
