@@ -17,9 +17,10 @@ paper's self-supervised multiscopic loss). Around it:
 - **resume**: :func:`resume` restores weights, optimizer and step count from ``latest.pt`` (falling
   back to ``last_good.pt`` if it is corrupt), else from ``--checkpoint``, else from the default
   weights ``online/weights/<preset>.pt`` when shipped, else a fresh init — and says which;
-- **telemetry**: every ``show_every`` steps the newest scene is run through the net and sent to
-  the Rerun stream (images, disparity, log σ, and on the sim rig EPE / Bad-2 against ground
-  truth); every step its loss terms and the step rate.
+- **telemetry**: every step its loss terms and the step rate go to the Rerun stream; every
+  ``show_every`` steps the loop publishes a copy of its weights (:meth:`FinetuneLoop.published_weights`)
+  for the live view (:mod:`online.liveview`), which runs the newest grabbed set through its own
+  copy of the net on its own thread and reports its EPE / Bad-2 back (:meth:`FinetuneLoop.record_live`).
 
 Torch threads are capped (``torch.set_num_threads``) so capture keeps real time on a small CPU.
 """
@@ -59,7 +60,7 @@ class LoopConfig:
     """Loop policy (the rig file's ``finetune.loop:``). Periods in steps. The batch size and
     crop are the trainer's (:class:`online.trainer.TrainConfig`), cut to the buffer's size.
 
-    show_every: stream the newest scene's prediction every this many steps.
+    show_every: publish the weights to the live view (online.liveview) every this many steps.
     guard_every, guard_margin: every this many steps (0: never) score the held-back scenes; roll back to
         the last good weights when the loss rose by more than this fraction.
     min_scenes: scenes the buffer must hold before the first step.
@@ -268,6 +269,8 @@ class FinetuneLoop:
         tc = trainer.cfg  # the trainer owns batch and crop; the crop is cut to the buffer's size
         self.batch = tc.batch
         self.crop = (min(tc.crop[0], buffer.height), min(tc.crop[1], buffer.width))
+        self._published: tuple[int, dict] | None = None  # (step, weights) for the live view
+        self._publish_weights()
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> FinetuneLoop:
@@ -352,7 +355,7 @@ class FinetuneLoop:
         step = self.trainer.step_count
         self._emit_scalars(step, losses)
         if st.steps_run % cfg.show_every == 0 or st.steps_run == 1:
-            self._show_newest(step)
+            self._publish_weights()
         if cfg.guard_every and st.steps_run % cfg.guard_every == 0:
             self._guard()
         if st.steps_run % cfg.checkpoint_every == 0:
@@ -457,7 +460,7 @@ class FinetuneLoop:
             "end": self.end_metrics,
             "eval_scenes": 0 if self.eval_set is None else self.eval_set.size,
             "last_loss": st.last_loss,
-            "live": [list(r) for r in st.live_history],
+            "live": [list(r) for r in list(st.live_history)],  # the live view appends meanwhile
             "heldback_loss": dict(self.heldback_loss),
             "rolled_back_at_end": self.rolled_back_at_end,
         }
@@ -473,35 +476,19 @@ class FinetuneLoop:
         scalars["drops/rollbacks"] = float(self.stats.rollbacks)
         self.on_frame(StreamFrame(step=step, scalars=scalars))
 
-    def _show_newest(self, step: int) -> None:
-        newest = self.buffer.newest()
-        if newest is None:
-            return
+    # -- the live view's side (online.liveview) -------------------------------------------------
+    def _publish_weights(self) -> None:
+        """Copy the weights (under the lock, on the training thread) for the live view."""
         with self._lock:
-            pred, log_sigma = predict_reference(self.trainer, newest, self.device)
-        metrics = score(pred, newest)
-        if metrics:
-            self.stats.live_metrics = metrics
-            self.stats.live_history.append((step, metrics["epe"], metrics["bad2"]))
-        if self.on_frame is None:
-            return
-        from online.stream import StreamFrame
+            state = {k: v.detach().clone() for k, v in self.trainer.net.state_dict().items()}
+            self._published = (int(self.trainer.step_count), state)
 
-        meta = self.buffer.newest_meta()
-        scalars = {}
-        if metrics:
-            scalars = {"eval/epe": metrics["epe"], "eval/bad2": metrics["bad2"]}
-        self.on_frame(
-            StreamFrame(
-                step=step,
-                capture_time_s=time.time(),
-                images={v: a[0] for v, a in newest.images.items()},
-                disparity=pred[0],
-                log_sigma=log_sigma[0],
-                focal_px=meta["focal_px"],
-                baseline_m=meta["baseline_m"],
-                scalars=scalars,
-                grab_ns=int(newest.grab_ns[0]) if newest.grab_ns is not None else None,
-            )
-        )
+    def published_weights(self) -> tuple[int, dict] | None:
+        """(step, model state dict) last published by the training thread; never waits for a
+        step (a reference swap, no lock)."""
+        return self._published
 
+    def record_live(self, step: int, metrics: dict[str, float]) -> None:
+        """The live view's metrics of the newest set it showed (the summary's live history)."""
+        self.stats.live_metrics = metrics
+        self.stats.live_history.append((step, metrics["epe"], metrics["bad2"]))

@@ -75,13 +75,15 @@ def test_logged_values_are_what_the_loop_computed(live_run):
     rec = read_rrd(live_run["rrd"])
     s = live_run["summary"]
     epe = rec.scalar_list("/eval/epe")
-    bad2 = dict(rec.scalar_list("/eval/bad2"))
-    assert epe and all(math.isfinite(v) for _, v in epe)
-    live = {int(step): (e, b) for step, e, b in s["live"]}
-    assert {int(k) for k, _ in epe} == set(live)
-    for step, v in epe:
-        assert v == pytest.approx(live[step][0], rel=1e-6)
-        assert bad2[step] == pytest.approx(live[step][1], rel=1e-6)
+    bad2 = [v for _, v in rec.scalar_list("/eval/bad2")]
+    assert epe and len(bad2) == len(epe) and all(math.isfinite(v) for _, v in epe)
+    # the live view shows several sets per weights step: each logged (step, EPE, Bad-2) is one
+    # the loop recorded (its live history), and every recorded one was logged
+    computed = sorted((int(st), e, b) for st, e, b in s["live"])
+    logged = sorted((int(st), e, b) for (st, e), b in zip(epe, bad2, strict=True))
+    assert len(logged) == len(computed)
+    for got, want in zip(logged, computed, strict=True):
+        assert got == pytest.approx(want, rel=1e-6)
     losses = rec.scalars("/loss/total")
     start = s["end_step"] - STEPS  # > 0 when it started from the shipped default weights
     assert sorted(losses) == list(range(start + 1, start + STEPS + 1))

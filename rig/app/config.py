@@ -3,8 +3,9 @@
 Each section is the config dataclass of the component it configures — ``cameras.<view>``:
 :class:`capture.camera.CameraConfig`, ``rail``: :class:`capture.rail.base.RailConfig`, ``sim``:
 :class:`capture.sim.config.SimConfig`, ``rectify``: :class:`calibration.rectify.RectifyConfig`,
-``finetune.train`` / ``finetune.loss`` / ``finetune.loop``: :class:`online.trainer.TrainConfig`,
-:class:`online.multiscopic.LossConfig`, :class:`online.finetune.LoopConfig`, ``rerun``:
+``finetune.train`` / ``finetune.loss`` / ``finetune.loop`` / ``finetune.live``:
+:class:`online.trainer.TrainConfig`, :class:`online.multiscopic.LossConfig`,
+:class:`online.finetune.LoopConfig`, :class:`online.liveview.LiveViewConfig`, ``rerun``:
 :class:`online.stream.StreamConfig`. The generic loader (:mod:`rig.configfile`) builds each from
 its type hints, so a field added to a component is a rig-file key with no change here. This
 module adds only what spans sections: what each rig kind needs, and that files exist.
@@ -23,6 +24,7 @@ from capture.camera import CameraConfig
 from capture.rail.base import RailConfig
 from capture.sim.config import SimConfig
 from online.finetune import LoopConfig
+from online.liveview import LiveViewConfig
 from online.multiscopic import LossConfig
 from online.stream import StreamConfig
 from online.trainer import TrainConfig
@@ -44,6 +46,7 @@ class FinetuneConfig:
                                  fixed={"loss": "finetune.loss"})
     loss: LossConfig = setting(factory=LossConfig)
     loop: LoopConfig = setting(factory=LoopConfig)
+    live: LiveViewConfig = setting(factory=LiveViewConfig)
 
     def __post_init__(self) -> None:
         if self.train.loss is not self.loss:
@@ -67,6 +70,9 @@ class RigConfig:
     max_skew_s: float | None = setting(None, POSITIVE)
     rectify: RectifyConfig = setting(factory=RectifyConfig)
     buffer_capacity: int = setting(64, POSITIVE)
+    # the ring buffer takes at most this many sets per second, the newest each time (the rest are
+    # never decoded); unset: every set it keeps up with. Not used for `finetune --data`.
+    buffer_take_hz: float | None = setting(None, POSITIVE)
     finetune: FinetuneConfig = setting(factory=FinetuneConfig)
     rerun: StreamConfig = setting(factory=StreamConfig)
     source_path: str | None = setting(None, derived="the file the rig was loaded from")

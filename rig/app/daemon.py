@@ -31,6 +31,7 @@ from capture.scene_source import SceneDirSource
 from capture.source import RigSource
 from online.checkpoint import set_aside_unusable
 from online.finetune import LAST_GOOD, LATEST, FinetuneLoop, resume
+from online.liveview import LiveView
 from online.stream import RerunStream, StreamConfig, StreamFrame
 from rig.app.config import RigConfig
 from rig.app.sdnotify import Notifier
@@ -79,6 +80,7 @@ class Daemon:
         self.pipeline: Pipeline | None = None
         self.buffer: RingBuffer | None = None
         self.loop: FinetuneLoop | None = None
+        self.live: LiveView | None = None
         self.stream: RerunStream | None = None
         self.started_from = ""
         self.result: dict[str, object] = {}
@@ -186,7 +188,14 @@ class Daemon:
             record = self._record
             log.info("recording rectified scenes to %s", self.opts.record_dir)
         self.pipeline = Pipeline(source, rectifier=rectifier, buffer=self.buffer, size=(h, w),
-                                 record=record)
+                                 record=record,
+                                 take_hz=None if self.opts.data_dir else self.cfg.buffer_take_hz)
+        # the viewer's inference: the newest grabbed set on its own copy of the net, never
+        # queued behind a training step
+        self.live = LiveView(fc.live, self.pipeline.newest, reference(),
+                             weights=self.loop.published_weights, rate_hz=scfg.rate_hz,
+                             on_frame=self.stream.submit, on_metrics=self.loop.record_live,
+                             device=device)
 
     # -- running -------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> int:
@@ -198,6 +207,7 @@ class Daemon:
             raise
         self.pipeline.start(open_source=False)
         self.loop.start()
+        self.live.start()
         self.notifier.ready(self._status_line())
         t0 = time.monotonic()  # --duration counts from here: fine-tuning time, not start-up
         log.info("ready: fine-tuning on %s", self._source_name())
@@ -218,6 +228,9 @@ class Daemon:
                 break
             if self.stream.failed is not None:
                 self.stop_reason = "streaming failed"
+                break
+            if self.live.failed is not None:
+                self.stop_reason = "live view failed"
                 break
             if self.loop.done.is_set():
                 self.stop_reason = f"{self.opts.steps} steps done"
@@ -269,6 +282,7 @@ class Daemon:
 
         try:
             self.pipeline.stop(timeout_s=min(2.0, bound / 4))
+            self.live.stop(timeout_s=min(3.0, bound / 4))  # before the summary and the stream
             ok = self.loop.stop(timeout_s=max(1.0, left() - 2.5))
             # the start evaluation timed the same work; 1.5× for a busier machine
             fits = 1.5 * self.loop.eval_time_s + 2.0 < left()
@@ -290,7 +304,8 @@ class Daemon:
             self.result["recorded"] = self.writer.written
             self.result["recording_stopped"] = self.recording_stopped
         log.info("stopped in %.2f s", time.monotonic() - t0)
-        failed = any(x.failed is not None for x in (self.loop, self.pipeline, self.stream))
+        failed = any(x.failed is not None
+                     for x in (self.loop, self.pipeline, self.stream, self.live))
         return 1 if failed or not ok else 0
 
     def _source_name(self) -> str:
@@ -317,6 +332,7 @@ class Daemon:
         out.update(self.pipeline.stats())
         out.update(self.buffer.stats())
         out.update(self.stream.stats())
+        out.update(self.live.stats())
         return out
 
     def _status_line(self) -> str:

@@ -1,0 +1,219 @@
+"""The live view: the newest grabbed set → disparity → the Rerun stream, on its own thread.
+
+Training steps take seconds on a small CPU; a viewer that waited for them showed what the rig saw
+several seconds ago. :class:`LiveView` runs beside the training thread instead:
+
+- at most ``rate_hz`` times a second (the stream's own rate, :class:`online.stream.StreamConfig`)
+  it takes the newest grabbed set (``newest``: :meth:`capture.pipeline.Pipeline.newest`, which
+  decodes and rectifies that one set only) — never a backlog, never a set it already showed;
+- it runs inference on **its own copy** of the network. The training thread publishes a copy of
+  its weights every ``show_every`` steps (:meth:`online.finetune.FinetuneLoop.published_weights`,
+  copied under the loop's lock by the training thread itself), and the live view loads the newest
+  published copy between two frames: inference never holds, or waits for, the training lock;
+- it scores the prediction against the set's ground truth where there is one (the sim rig) and
+  reports the metrics back (``on_metrics``: the loop's live history, used by the summary);
+- it submits a :class:`online.stream.StreamFrame` carrying the set's grab time (``grab_ns``),
+  so the stream's grab → log latency is exact. The frame's ``step`` is the training step of the
+  weights that made it.
+
+Torch's intra-op thread count is process-wide in this build (``torch.set_num_threads`` in one
+thread changes it for all), so the live view does not set it: ``finetune.loop.torch_threads``
+(1 by default) holds for both threads.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from capture.multiview import Multiview
+from capture.ringbuffer import Batch
+from online.finetune import predict_reference, score
+from rig.configfile import setting
+from rig.errors import DataError
+
+log = logging.getLogger("rigd.online.liveview")
+
+
+@dataclass
+class LiveViewConfig:
+    """The rig file's ``finetune.live:``. ``scale``: infer at 1/scale of the working size (1, 2
+    or 4; the disparity is upsampled back, so the viewer still shows the working size) — a
+    faster, coarser live view on a busy CPU; training and its metrics are unaffected."""
+
+    scale: int = setting(1, (lambda v: v in (1, 2, 4), "1, 2 or 4"))
+
+
+def batch_of(mv: Multiview) -> Batch:
+    """A rectified view set as a 1-scene :class:`~capture.ringbuffer.Batch` (full size)."""
+    views = mv.views
+    gt = occ = None
+    if mv.gt_disparity is not None:
+        gt = np.nan_to_num(np.asarray(mv.gt_disparity, np.float32), nan=0.0, posinf=0.0,
+                           neginf=0.0)[None]
+        h, w = mv.size
+        occ = {v: (mv.occlusion[v] if v in mv.occlusion else np.zeros((h, w), bool))[None]
+               for v in views if v != "center"}
+    return Batch(
+        images={v: mv.images[v][None] for v in views},
+        scales={v: np.array([mv.scale(v) if v != "center" else 1.0], np.float32) for v in views},
+        gt_disparity=gt, occlusion=occ, seqs=np.array([mv.seq], np.int64),
+        origins=np.zeros((1, 2), np.int64), grab_ns=np.array([grab_ns(mv)], np.int64),
+    )
+
+
+def grab_ns(mv: Multiview) -> int:
+    """The set's grab time: its latest view's ``time.monotonic_ns()`` (as the ring buffer's)."""
+    return int(max(mv.timestamps_ns.values())) if mv.timestamps_ns else 0
+
+
+def downscale(batch: Batch, scale: int) -> Batch:
+    """The batch's images at 1/scale (area filter), for a cheaper inference."""
+    if scale == 1:
+        return batch
+    h, w = next(iter(batch.images.values())).shape[1:3]
+    size = (max(1, w // scale), max(1, h // scale))
+    images = {v: np.stack([cv2.resize(a[b], size, interpolation=cv2.INTER_AREA)
+                           for b in range(a.shape[0])]) for v, a in batch.images.items()}
+    return Batch(images=images, scales=batch.scales, gt_disparity=None, occlusion=None,
+                 seqs=batch.seqs, origins=batch.origins, grab_ns=batch.grab_ns)
+
+
+class LiveView:
+    """The live-view thread. ``start()``, ``stop()``; ``shown`` counts frames submitted.
+
+    newest: ``newest(after_seq, timeout_s) → Multiview | None`` (``Pipeline.newest``).
+    model: the live view's own trainer (an ``online.trainer.Trainer``; only ``predict`` and
+        ``net`` are used), never the one that trains.
+    weights: ``() → (step, model state dict) | None``: the newest weights the trainer published
+        (``FinetuneLoop.published_weights``); loaded when their step changed.
+    rate_hz: frames per second at most (0: as fast as sets and inference allow).
+    on_frame: receives each :class:`online.stream.StreamFrame` (``RerunStream.submit``).
+    on_metrics: ``(step, metrics)`` for each shown set with ground truth.
+    """
+
+    def __init__(self, cfg: LiveViewConfig, newest: Callable[..., Multiview | None], model, *,
+                 weights: Callable[[], tuple[int, dict] | None] | None = None,
+                 rate_hz: float = 2.0, on_frame: Callable[[object], object] | None = None,
+                 on_metrics: Callable[[int, dict], None] | None = None, device=None):
+        self.cfg = cfg
+        self.newest = newest
+        self.model = model
+        self.weights = weights
+        self.rate_hz = rate_hz
+        self.on_frame = on_frame
+        self.on_metrics = on_metrics
+        self.device = device
+        self.step = 0  # training step of the weights in use
+        self.shown = 0
+        self.refreshes = 0
+        self.rejected = 0  # sets that did not fit (DataError), skipped
+        self.last_seq: int | None = None
+        self.last_grab_ns: int | None = None
+        self.failed: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.refresh()
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> LiveView:
+        self._thread = threading.Thread(target=self._run, name="liveview", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 3.0) -> bool:
+        """Stop after the current frame; True when the thread ended within ``timeout_s``."""
+        self._stop.set()
+        if self._thread is None:
+            return True
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.warning("live view: the frame in progress did not finish within %.1f s", timeout_s)
+            return False
+        return True
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- work ----------------------------------------------------------------------------------
+    def refresh(self) -> bool:
+        """Load the trainer's newest published weights when they are newer; True if loaded."""
+        got = self.weights() if self.weights is not None else None
+        if got is None or (self.refreshes and got[0] == self.step):
+            return False
+        step, state = got
+        self.model.net.load_state_dict(state)
+        self.step = int(step)
+        self.refreshes += 1
+        return True
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz if self.rate_hz > 0 else 0.0
+        next_t = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                wait = next_t - time.monotonic()
+                if wait > 0 and self._stop.wait(wait):
+                    break
+                try:
+                    mv = self.newest(after_seq=self.last_seq, timeout_s=0.2)
+                except DataError as e:
+                    self.rejected += 1
+                    log.warning("live view: set skipped: %s", e)
+                    continue
+                if mv is None:
+                    continue
+                next_t = max(next_t + period, time.monotonic())
+                self.refresh()
+                self.show(mv)
+        except BaseException as e:  # recorded: the daemon stops on it
+            self.failed = e
+            log.exception("live view: the thread failed")
+
+    def show(self, mv: Multiview) -> None:
+        """Infer on ``mv``, score it, and submit its frame."""
+        import torch
+
+        self.last_seq = mv.seq
+        batch = batch_of(mv)
+        with torch.inference_mode():
+            pred, log_sigma = predict_reference(self.model, downscale(batch, self.cfg.scale),
+                                                self.device)
+        disp, sig = pred[0], log_sigma[0]
+        s = self.cfg.scale
+        if s != 1:
+            h, w = mv.size
+            disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_LINEAR) * s
+            sig = cv2.resize(sig, (w, h), interpolation=cv2.INTER_LINEAR)
+        metrics = score(disp[None], batch)
+        if metrics and self.on_metrics is not None:
+            self.on_metrics(self.step, metrics)
+        self.last_grab_ns = grab_ns(mv)
+        self.shown += 1
+        if self.on_frame is None:
+            return
+        from online.stream import StreamFrame
+
+        scalars = {"eval/epe": metrics["epe"], "eval/bad2": metrics["bad2"]} if metrics else {}
+        self.on_frame(StreamFrame(
+            step=self.step,
+            capture_time_s=mv.wall_time or time.time(),
+            images=dict(mv.images),
+            disparity=disp,
+            log_sigma=sig,
+            focal_px=float(mv.focal_px or 0.0),
+            baseline_m=float(mv.baseline_ref_m),
+            scalars=scalars,
+            grab_ns=self.last_grab_ns or None,
+        ))
+
+    def stats(self) -> dict[str, float]:
+        return {"live_shown": float(self.shown), "live_refreshes": float(self.refreshes),
+                "live_rejected": float(self.rejected)}

@@ -1,0 +1,153 @@
+"""The live view (online/liveview.py): inference on its own copy of the net, on its own thread,
+never queued behind a training step; frames carry the grab time of the set they show."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from capture.ringbuffer import RingBuffer
+from capture.sim import SimConfig, SimRig
+from online.finetune import FinetuneLoop, LoopConfig
+from online.liveview import LiveView, LiveViewConfig, batch_of
+from online.trainer import TrainConfig, Trainer
+from rig.errors import DataError
+from tests.waiting import wait_until
+
+CROP = (32, 64)
+
+
+def _trainer() -> Trainer:
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    return Trainer(TrainConfig(preset="small", batch=1, crop=CROP))
+
+
+class SimSets:
+    """A ``newest(after_seq, timeout_s)`` stand-in for Pipeline.newest: a fresh sim set per
+    call, its grab time remembered by seq."""
+
+    def __init__(self, seed: int = 7, fail_first: int = 0):
+        self.rig = SimRig(SimConfig(width=128, height=64, focal_px=100.0, seed=seed,
+                                    relayout_every=2))
+        self.grabs: dict[int, int] = {}
+        self.images: dict[int, np.ndarray] = {}
+        self.fail_first = fail_first
+        self.calls = 0
+
+    def __call__(self, after_seq=None, timeout_s=0.0):
+        self.calls += 1
+        if self.calls <= self.fail_first:
+            raise DataError("scene 0: expected 64×128 rectified views, got 32×32")
+        mv = self.rig.capture()
+        assert after_seq is None or mv.seq > after_seq
+        self.grabs[mv.seq] = max(mv.timestamps_ns.values())
+        self.images[mv.seq] = mv.images["center"]
+        return mv
+
+
+@pytest.fixture(scope="module")
+def buffer() -> RingBuffer:
+    rig = SimRig(SimConfig(width=128, height=64, focal_px=100.0, seed=5, relayout_every=3))
+    buf = RingBuffer(8, ("left", "center", "right"), 64, 128, with_gt=True, min_change=0)
+    for _ in range(6):
+        buf.push(rig.capture())
+    return buf
+
+
+def test_live_view_shows_newer_sets_while_a_training_step_is_blocked(tmp_path, buffer):
+    trainer = _trainer()
+    in_step, release = threading.Event(), threading.Event()
+    real_step = trainer.step
+
+    def blocked_step(batch):  # holds the loop's training lock until released
+        in_step.set()
+        assert release.wait(120), "the test never released the step"
+        return real_step(batch)
+
+    trainer.step = blocked_step
+    cfg = LoopConfig(checkpoint_dir=str(tmp_path / "ck"), show_every=1, guard_every=0,
+                     n_eval_scenes=1, max_steps=3)
+    loop = FinetuneLoop(cfg, buffer, trainer)
+    sets = SimSets()
+    frames: list = []
+    live = LiveView(LiveViewConfig(), sets, _trainer(), weights=loop.published_weights,
+                    rate_hz=0.0, on_frame=frames.append, on_metrics=loop.record_live)
+    assert live.step == 0 and live.refreshes == 1  # the loop's start weights
+    loop.start()
+    try:
+        assert in_step.wait(120), "the first training step never started"
+        live.start()
+        # three sets shown while the step still holds the lock: inference did not queue
+        assert wait_until(lambda: len(frames) >= 3)
+        assert not release.is_set() and loop.stats.steps_run == 0
+        seqs = [live_seq(f, sets) for f in frames]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # always a newer set
+        for f, seq in zip(frames, seqs, strict=True):
+            assert f.grab_ns == sets.grabs[seq]  # the grab time of the set it shows
+            assert f.step == 0
+            assert f.disparity.shape == (64, 128) and np.isfinite(f.disparity).all()
+            assert set(f.images) == {"left", "center", "right"}
+            assert "eval/epe" in f.scalars
+        # the metrics went back to the loop (the summary's live history)
+        assert wait_until(lambda: len(loop.stats.live_history) >= 3)
+        assert loop.stats.live_history[0][0] == 0 and loop.stats.live_metrics
+        release.set()
+        # the trainer publishes its weights after each step; the live view takes them up
+        assert wait_until(lambda: live.step >= 1 and frames[-1].step >= 1)
+        assert loop.done.wait(120) and loop.failed is None
+    finally:
+        release.set()
+        assert live.stop(timeout_s=60)
+        loop.stop(timeout_s=60)
+    assert not live.alive and live.failed is None
+    assert live.shown == len(frames)
+    assert loop.summary()["live"]
+
+
+def live_seq(frame, sets: SimSets) -> int:
+    """The seq of the set a frame shows (its center image is that set's)."""
+    return next(s for s, im in sets.images.items() if np.array_equal(im, frame.images["center"]))
+
+
+def test_frames_carry_scene_geometry_and_metrics_against_ground_truth():
+    sets = SimSets(seed=11)
+    frames: list = []
+    metrics: list = []
+    live = LiveView(LiveViewConfig(scale=2), sets, _trainer(), rate_hz=0.0,
+                    on_frame=frames.append, on_metrics=lambda s, m: metrics.append((s, m)))
+    mv = sets()
+    live.show(mv)
+    (f,) = frames
+    assert f.grab_ns == max(mv.timestamps_ns.values())
+    assert f.focal_px == pytest.approx(100.0) and f.baseline_m == pytest.approx(0.04)
+    # inferred at half size, shown at the working size
+    assert f.disparity.shape == f.log_sigma.shape == (64, 128)
+    assert metrics and metrics[0][1]["epe"] == f.scalars["eval/epe"]
+    b = batch_of(mv)
+    assert b.images["center"].shape == (1, 64, 128, 3) and b.gt_disparity.shape == (1, 64, 128)
+    assert float(b.scales["right"][0]) == pytest.approx(1.0)
+
+
+def test_a_set_that_does_not_fit_is_skipped_and_stop_is_clean():
+    sets = SimSets(seed=3, fail_first=2)
+    frames: list = []
+    live = LiveView(LiveViewConfig(), sets, _trainer(), rate_hz=0.0, on_frame=frames.append).start()
+    assert wait_until(lambda: len(frames) >= 1)
+    assert live.rejected == 2 and live.failed is None
+    assert live.stop(timeout_s=60) and not live.alive
+    shown = live.shown
+    assert live.shown == shown == len(frames)
+
+
+def test_stop_returns_while_no_set_arrives():
+    def never(after_seq=None, timeout_s=0.0):
+        threading.Event().wait(timeout_s)
+        return None
+
+    live = LiveView(LiveViewConfig(), never, _trainer(), rate_hz=5.0).start()
+    assert wait_until(lambda: live.alive)
+    assert live.stop(timeout_s=60) and not live.alive and live.shown == 0
