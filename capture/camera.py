@@ -40,6 +40,14 @@ class CameraConfig:
     white_balance_k: float | None = setting(
         None, (lambda v: 1000 <= v <= 15000, "a colour temperature from 1000 to 15000 K"))
     serial: str | None = None
+    # recordings only (a video file or an image sequence): rewind at the end and play again;
+    # false: the end of the recording ends the run, with a summary line that says so
+    loop: bool = False
+
+
+class RecordingEnded(DeviceError):
+    """A recording used as a camera source reached its end (and does not loop). Not a device
+    fault to reopen: the pipeline ends the capture cleanly, and the run says so."""
 
 
 @dataclass

@@ -34,9 +34,9 @@ from typing import Any
 
 import cv2
 
-from capture.camera import Camera, CameraConfig, CameraStats, Frame
+from capture.camera import Camera, CameraConfig, CameraStats, Frame, RecordingEnded
 from capture.decode import decode_jpeg, is_jpeg
-from rig.errors import DataError, DeviceError
+from rig.errors import ConfigError, DataError, DeviceError
 
 log = logging.getLogger("rigd.capture.opencv_camera")
 
@@ -190,7 +190,9 @@ class OpenCVCamera(Camera):
         clock: timestamp source in ns (default ``time.monotonic_ns``; tests inject offsets).
         pace: recordings only: True → grab at ``cfg.fps`` on a grid of the monotonic clock like a
             free-running camera; False → grab one frame per request (frame-exact replay).
-        loop: recordings only: rewind at the end instead of ending.
+        loop: recordings only: rewind at the end instead of ending (default: ``cfg.loop``);
+            at the end of a recording that does not loop, requests fail with
+            :class:`~capture.camera.RecordingEnded`.
         stall_periods, min_stall_s: no frame for max(min_stall_s, stall_periods × period) → the
             source counts as stalled and is reopened.
         backoff_s: (first, max) delay between reopen attempts; doubles per failure.
@@ -206,7 +208,7 @@ class OpenCVCamera(Camera):
         capture_factory: CaptureFactory | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
         pace: bool = True,
-        loop: bool = False,
+        loop: bool | None = None,
         stall_periods: float = 5.0,
         min_stall_s: float = 0.5,
         backoff_s: tuple[float, float] = (0.05, 2.0),
@@ -220,7 +222,12 @@ class OpenCVCamera(Camera):
         self._clock = clock
         self._pace = pace and self.spec.recorded
         self._on_demand = self.spec.recorded and not pace
-        self._loop = loop
+        self._loop = cfg.loop if loop is None else loop
+        if cfg.loop and not self.spec.recorded:
+            raise ConfigError(
+                f"cameras.{name}.loop: only a recording (video file or image sequence) can loop; "
+                f"{cfg.source!r} is a live camera: remove loop"
+            )
         self._period_ns = int(1e9 / cfg.fps)
         self._stall_ns = int(max(min_stall_s, stall_periods / cfg.fps) * 1e9)
         self._backoff = backoff_s
@@ -293,7 +300,7 @@ class OpenCVCamera(Camera):
         fut: Future[Frame] = Future()
         with self._cond:
             if self._ended is not None:
-                fut.set_exception(DeviceError(self._ended))
+                fut.set_exception(RecordingEnded(self._ended))
                 return fut
             if self._thread is None:
                 fut.set_exception(DeviceError(f"camera {self.name}: not open; call open() first"))
@@ -464,12 +471,12 @@ class OpenCVCamera(Camera):
                 cap.release()
 
     # ---- the reader thread -----------------------------------------------------------
-    def _fail_pending(self, message: str) -> None:
+    def _fail_pending(self, message: str, error: type[DeviceError] = DeviceError) -> None:
         with self._cond:
             pending, self._requests = self._requests, []
         for r in pending:
             if not r.future.done():
-                r.future.set_exception(DeviceError(message))
+                r.future.set_exception(error(message))
 
     def _on_grab(self, ts: int) -> None:
         """Book a successful grab; decode it if a request wants it."""
@@ -552,7 +559,7 @@ class OpenCVCamera(Camera):
         with self._cond:
             self._ended = msg
         self._release()
-        self._fail_pending(msg)
+        self._fail_pending(msg, RecordingEnded)
 
     def _run(self) -> None:
         delay = self._backoff[0]
@@ -604,8 +611,9 @@ class OpenCVCamera(Camera):
             if ok:
                 self._on_grab(ts)
                 continue
-            if self._at_end_of_recording():
-                self._handle_end()
+            if self._at_end_of_recording() or (
+                    self.spec.recorded and self._frames_in_source == 0 and self._grabs_since_open):
+                self._handle_end()  # (a recording of unknown length ends at its first failed grab)
                 continue
             with self._cond:
                 self._stats.read_failures += 1

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from capture.camera import RecordingEnded
 from capture.multiview import Multiview
 from capture.ringbuffer import RingBuffer
 from capture.source import RigSource
@@ -187,6 +188,7 @@ class Pipeline:
         self.last_grab_ns: int | None = None
         self.reopens = 0
         self.finished = threading.Event()  # set when max_scenes were captured (or source ended)
+        self.ended: str | None = None  # why a recording used as a camera source ended
         self.failed: BaseException | None = None  # a stage's programming or config error
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -252,6 +254,11 @@ class Pipeline:
                 mv = self.source.grab_set()
             except StopIteration:
                 log.info("pipeline: source has no more scenes")
+                self.finished.set()
+                return
+            except RecordingEnded as e:  # before DEVICE_FAULTS: the end is no fault to reopen
+                self.ended = str(e)
+                log.info("pipeline: the recording ended (%s)", e)
                 self.finished.set()
                 return
             except DataError as e:

@@ -90,3 +90,19 @@ def test_udev_rules_name_cameras_and_rail_for_the_service_groups():
     rails = [ln for ln in lines if 'SUBSYSTEM=="tty"' in ln or 'SUBSYSTEM=="usb"' in ln]
     assert rails and all('GROUP="dialout"' in ln for ln in rails)
     assert any('ATTR{idVendor}=="1ffb"' in ln for ln in rails)  # Pololu Tic
+
+
+@pytest.mark.parametrize("name", UNITS)
+def test_exec_start_is_a_valid_unbounded_rigd_command(name):
+    """ExecStart parses with rigd's own parser, and the capture service runs --forever (not a
+    year-long --duration)."""
+    import shlex
+
+    from rig.app.cli import build_parser
+
+    argv = shlex.split(_directives(name)["ExecStart"][0])[1:]
+    args = build_parser(argv[0]).parse_args(argv)
+    if argv[0] == "capture":
+        assert args.forever and args.duration is None and args.scenes is None
+    if argv[0] == "finetune":
+        assert args.steps is None and args.duration is None

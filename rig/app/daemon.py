@@ -226,6 +226,9 @@ class Daemon:
             if self.pipeline.failed is not None:
                 self.stop_reason = "capture failed"
                 break
+            if self.pipeline.ended is not None:  # a recording used as a camera, not looping
+                self.stop_reason = "the recording ended"
+                break
             if self.stream.failed is not None:
                 self.stop_reason = "streaming failed"
                 break

@@ -26,6 +26,9 @@ def add_parser(sub) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--scenes", type=int, help="stop after N scenes")
     g.add_argument("--duration", type=float, help="stop after S seconds")
+    g.add_argument("--forever", action="store_true",
+                   help="until stopped (SIGTERM/Ctrl-C) or a recording used as a camera ends: "
+                   "the service unit's mode")
     p.add_argument("--raw", action="store_true", help="record the raw (unrectified) frames")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
@@ -111,7 +114,8 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
         notifier.ready(f"recording to {args.out}")
         wd = notifier.watchdog_interval_s
         tick = min(1.0, wd) if wd else 1.0
-        while not stop.requested and not enough.is_set() and pipe.failed is None:
+        while (not stop.requested and not enough.is_set() and pipe.failed is None
+               and not pipe.finished.is_set()):  # finished: a recording used as a camera ended
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
             stop.event.wait(tick)
@@ -133,6 +137,8 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
     why = f" (stopped by {stop.signal_name})" if stop.signal_name else ""
     if failure:
         why = " (recording stopped: see the error)"
+    elif pipe.ended and not stop.signal_name:
+        why = f" (the recording ended: {pipe.ended})"
     dropped = 0 if failure else int(st["dropped_before_record"] + st["dropped_before_rectify"])
     print(
         f"captured {writer.written} scene(s) to {args.out} in {dt:.1f} s "
