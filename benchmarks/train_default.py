@@ -120,6 +120,10 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint-every", type=int, default=100)
     ap.add_argument("--eval-every", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--real-fraction", type=float, default=0.0,
+                    help="share of stage-2 batches drawn from the real triplets alone (their "
+                         "ground truth unused); 0 = sampled with the sim scenes by count")
+    ap.add_argument("--real-from", type=int, default=0, help="first step of --real-fraction")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -155,6 +159,9 @@ def main(argv=None) -> int:
                       + sim_scenes(200, 640, 480, 560.0, seed=11, hard=True) + real1 + real2)
             print(f"stage 2: {len(stage2)} scenes", flush=True)
         scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (160, 320))
+        if (step >= max(args.stage2_at, args.real_from) and real1
+                and rng.random() < args.real_fraction):
+            scenes = real1 + real2
         lr = lr_at(step, args.steps, args.lr, args.lr_min)
         for g in trainer.optimizer.param_groups:
             g["lr"] = lr
