@@ -619,10 +619,13 @@ def section_bench(ctx) -> dict:
         sgbm = {r["size"]: r["forward_s"] for r in net["rows"] if r["preset"] == "sgbm"}
         for r in net["rows"]:
             if r["preset"] != "sgbm" and r["variant"] == "bf16+cl3d":
+                def num(x, spec: str) -> str:  # a skipped measurement is "" in the JSON
+                    return format(x, spec) if isinstance(x, int | float) else "–"
+
                 lines.append(f"| bench_network | {r['preset']} {r['size']} forward / train step s "
-                             f"(bf16) | {r['forward_s']:.2f} / {r['step_s']:.2f} | SGBM "
-                             f"{sgbm.get(r['size'], float('nan')):.2f} | {r['fwd/sgbm']:.1f} / "
-                             f"{r['step/sgbm']:.1f} |")
+                             f"(bf16) | {num(r['forward_s'], '.2f')} / {num(r['step_s'], '.2f')} "
+                             f"| SGBM {sgbm.get(r['size'], float('nan')):.2f} | "
+                             f"{num(r['fwd/sgbm'], '.1f')} / {num(r['step/sgbm'], '.1f')} |")
     ll = load("bench_live_loop")
     if ll:
         rows = {r["run"].split(" ")[0]: r for r in ll["rows"]}
