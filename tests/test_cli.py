@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -9,6 +10,8 @@ import pytest
 
 from rig import __version__
 from rig.app import cli
+from rig.app.cli import COMMANDS
+from tests.conftest import REPO
 
 
 def test_version_and_help(capsys):
@@ -60,3 +63,24 @@ def test_logging_follows_stderr_so_a_late_thread_never_hits_a_closed_file(monkey
     monkeypatch.setattr(sys, "stderr", new)
     logging.getLogger("rigd.test").warning("after the swap")
     assert "after the swap" in new.getvalue() and "Logging error" not in new.getvalue()
+
+
+_HELP_IMPORTS = """
+import sys
+from rig.app.cli import main
+try:
+    main([sys.argv[1], "--help"])
+except SystemExit as e:
+    assert e.code == 0, e.code
+print("torch" in sys.modules, file=sys.stderr)
+"""
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_help_of_every_command_imports_no_torch(command):
+    """`rigd COMMAND --help` answers at once: torch (seconds to import) stays unloaded."""
+    p = subprocess.run([sys.executable, "-c", _HELP_IMPORTS, command], capture_output=True,
+                       text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert p.returncode == 0, p.stderr
+    assert f"rigd {command}" in p.stdout
+    assert p.stderr.strip().splitlines()[-1] == "False", f"{command} --help imported torch"

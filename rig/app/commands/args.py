@@ -3,8 +3,23 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable, Iterable
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def lazy_choice(load: Callable[[], Iterable[str]]) -> Callable[[str], str]:
+    """An argparse ``type`` that accepts one of ``load()``'s names, read when a value is parsed,
+    not while ``--help`` is printed (argparse lists ``choices`` in every help text): the names
+    may live in a module that imports torch. Give the argument a ``metavar``."""
+    def check(value: str) -> str:
+        names = list(load())
+        if value not in names:
+            raise argparse.ArgumentTypeError(
+                f"invalid choice: {value!r} (choose from {', '.join(map(repr, names))})")
+        return value
+    check.__name__ = "choice"
+    return check
 
 
 def add_log_level_arg(p: argparse.ArgumentParser, default=argparse.SUPPRESS) -> None:

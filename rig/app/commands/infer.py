@@ -9,21 +9,7 @@ the smaller σ (the left pair is assumed to have the same baseline as the right 
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import cv2
-import numpy as np
-import torch
-
-from online.checkpoint import load_network, resolve_checkpoint
-from online.network import LOG_SIGMA_LIMIT, match_many
-from online.trainer import resolve_device
-from rig.app.commands.args import add_device_arg, apply_threads
-from rig.errors import DataError
-from rig.paths import check_input_file, check_output_dir
-
-OUTPUT_NAMES = ("disparity.png", "disparity.npy", "disparity_color.png", "uncertainty.png",
-                "uncertainty.npy")
+from rig.app.commands.args import add_device_arg
 
 
 def add_parser(subparsers) -> None:
@@ -41,74 +27,7 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def read_rgb(path: str) -> np.ndarray:
-    check_input_file(path, "image", "a PNG or JPEG file")  # before OpenCV warns about it
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DataError(f"image {str(path)!r} cannot be decoded; expected a PNG or JPEG file")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def colorize(disp: np.ndarray, max_disp: float) -> np.ndarray:
-    """(H, W) px → (H, W, 3) uint8 BGR turbo image, 0 … max_disp."""
-    x = np.clip(disp / max(max_disp, 1e-6), 0.0, 1.0)
-    return cv2.applyColorMap((x * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-
-
-def write_outputs(out: Path, disp: np.ndarray, log_sigma: np.ndarray, max_disp: float) -> None:
-    created = not out.exists()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        _write_outputs(out, disp, log_sigma, max_disp)
-    except (OSError, DataError) as e:
-        for name in OUTPUT_NAMES:  # nothing half-written left behind
-            (out / name).unlink(missing_ok=True)
-        if created:
-            try:
-                out.rmdir()
-            except OSError:
-                pass
-        if isinstance(e, DataError):
-            raise
-        raise DataError(f"-o {str(out)!r}: cannot write the outputs ({e.strerror or e}); choose a "
-                        "writable folder") from None
-
-
-def _write_outputs(out: Path, disp: np.ndarray, log_sigma: np.ndarray, max_disp: float) -> None:
-    d16 = np.clip(np.round(disp * 256.0), 0, 65535).astype(np.uint16)
-    for name, img in (("disparity.png", d16), ("disparity_color.png", colorize(disp, max_disp)),
-                      ("uncertainty.png", ((log_sigma + LOG_SIGMA_LIMIT) / (2 * LOG_SIGMA_LIMIT)
-                                           * 255).clip(0, 255).astype(np.uint8))):
-        if not cv2.imwrite(str(out / name), img):
-            raise DataError(f"output {out / name}: expected a writable folder, the write failed")
-    np.save(out / "disparity.npy", disp.astype(np.float32))
-    np.save(out / "uncertainty.npy", np.exp(log_sigma).astype(np.float32))
-
-
 def run(args) -> int:
-    apply_threads(args)
-    check_output_dir(args.out, "-o")  # before inference, not after it
-    paths = {"center": args.center, "right": args.right}
-    if args.left:
-        paths["left"] = args.left
-    images = {v: read_rgb(p) for v, p in paths.items()}
-    shapes = {v: im.shape for v, im in images.items()}
-    if len(set(shapes.values())) != 1:
-        raise DataError(f"images: expected one size for all views (rectified), found {shapes}")
-    device = resolve_device(args.device)
-    net = load_network(resolve_checkpoint(args.checkpoint), device, max_disp=args.max_disp)
-    t = {v: torch.from_numpy(im).permute(2, 0, 1).float().div(255.0).contiguous()[None].to(device)
-         for v, im in images.items()}
-    with torch.no_grad():
-        out = match_many(net, t["center"], {v: x for v, x in t.items() if v != "center"})
-    disp, log_sigma = out["right"]
-    if "left" in out:
-        dl, sl = out["left"]
-        use_left = sl < log_sigma
-        disp = torch.where(use_left, dl, disp)
-        log_sigma = torch.where(use_left, sl, log_sigma)
-    d = disp[0, 0].float().cpu().numpy()
-    s = log_sigma[0, 0].float().cpu().numpy()
-    write_outputs(Path(args.out), d, s, net.preset.max_disp)
-    print(f"wrote {args.out}/disparity.png ({d.shape[1]}×{d.shape[0]}, {d.min():.1f}…{d.max():.1f} px)")
-    return 0
+    from rig.app.commands.infer_run import run as run_infer
+
+    return run_infer(args)

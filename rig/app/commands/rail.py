@@ -9,7 +9,6 @@ import logging
 from capture.rail.base import RailConfig
 from capture.rail.factory import make_rail
 from rig.app.commands.args import add_rig_arg
-from rig.app.config import load_rig
 from rig.errors import ConfigError
 
 log = logging.getLogger("rigd.app.commands.rail")
@@ -34,6 +33,8 @@ def add_parser(subparsers) -> None:
 def rail_config(args: argparse.Namespace) -> RailConfig:
     rail = None
     if args.rig:
+        from rig.app.config import load_rig  # the rig file's config pulls in torch
+
         rail = load_rig(args.rig).rail
         if rail is None and not (args.port or args.serial_number):
             raise ConfigError(f"rig file {args.rig!r} has no rail section; add one (see rig/examples/moving-eye.yaml)")
