@@ -49,6 +49,8 @@ class RecordingEnded(DeviceError):
     """A recording used as a camera source reached its end (and does not loop). Not a device
     fault to reopen: the pipeline ends the capture cleanly, and the run says so."""
 
+    retryable = False
+
 
 @dataclass
 class Frame:

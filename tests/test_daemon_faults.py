@@ -404,3 +404,22 @@ def test_daemon_exits_non_zero_when_a_driver_has_a_bug(tmp_path):
     d = Daemon(cfg, DaemonOptions(), source=src, notifier=Notifier(None))
     assert d.run(threading.Event()) == 1
     assert d.stop_reason == "capture failed" and isinstance(d.pipeline.failed, TypeError)
+
+
+def test_first_capture_is_not_retried_when_retrying_cannot_help():
+    """A locked rail (RailLocked.retryable = False) fails the first capture at once: no 30 s of
+    reopening a rail that only a person can home or unlock."""
+    from capture.rail.base import RailLocked
+    from rig.app.daemon import Daemon
+
+    class Locked:
+        calls = 0
+
+        def capture(self):
+            self.calls += 1
+            raise RailLocked("rail: in alarm; home the rail (rigd rail home)")
+
+    src = Locked()
+    with pytest.raises(RailLocked):
+        Daemon._first_scene(None, src, None)
+    assert src.calls == 1

@@ -105,8 +105,8 @@ class Daemon:
                 mv = source.capture()
                 break
             except DEVICE_FAULTS as e:  # anything else is not going to pass by retrying
-                if time.monotonic() > deadline:
-                    raise
+                if time.monotonic() > deadline or not getattr(e, "retryable", True):
+                    raise  # (a locked rail, an ended recording: reopening does not help)
                 log.warning("first capture failed (%s); retrying", e)
                 time.sleep(0.5)
                 source.close()
