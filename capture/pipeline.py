@@ -356,13 +356,18 @@ class Pipeline:
     def _rectify(self, grabbed) -> None:
         self._rect.put(self._process(grabbed))
 
-    def newest(self, after_seq: int | None = None, timeout_s: float = 0.0) -> Multiview | None:
+    def newest(self, after_seq: int | None = None, timeout_s: float = 0.0,
+               fresh: bool = False) -> Multiview | None:
         """The newest grabbed set, decoded and rectified at the working size — on this thread
         unless another consumer took the same set — or None when no set newer than
         ``after_seq`` arrives within ``timeout_s``. For consumers with their own rate (the live
-        view); the sets they skip are never decoded for them. DataError when it does not fit."""
+        view); the sets they skip are never decoded for them. DataError when it does not fit.
+        ``fresh``: wait for a set grabbed after this call (the live view: the least grab →
+        display latency, at the cost of waiting up to one frame period)."""
         deadline = time.monotonic() + timeout_s
         with self._latest_cv:
+            if fresh and self._latest is not None:
+                after_seq = max(self._latest.seq, -1 if after_seq is None else after_seq)
             while (self._latest is None
                    or (after_seq is not None and self._latest.seq <= after_seq)):
                 left = deadline - time.monotonic()

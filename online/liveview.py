@@ -4,8 +4,9 @@ Training steps take seconds on a small CPU; a viewer that waited for them showed
 several seconds ago. :class:`LiveView` runs beside the training thread instead:
 
 - at most ``rate_hz`` times a second (the stream's own rate, :class:`online.stream.StreamConfig`)
-  it takes the newest grabbed set (``newest``: :meth:`capture.pipeline.Pipeline.newest`, which
-  decodes and rectifies that one set only) — never a backlog, never a set it already showed;
+  it takes the next set grabbed (``newest``: :meth:`capture.pipeline.Pipeline.newest` with
+  ``fresh``, which decodes and rectifies that one set only) — never a backlog, never a set it
+  already showed, never one that waited for it;
 - it runs inference on **its own copy** of the network. The training thread publishes a copy of
   its weights every ``show_every`` steps (:meth:`online.finetune.FinetuneLoop.published_weights`,
   copied under the loop's lock by the training thread itself), and the live view loads the newest
@@ -23,7 +24,9 @@ thread changes it for all), so the live view does not set it: ``finetune.loop.to
 
 from __future__ import annotations
 
+import collections
 import logging
+import statistics
 import threading
 import time
 from collections.abc import Callable
@@ -88,7 +91,7 @@ def downscale(batch: Batch, scale: int) -> Batch:
 class LiveView:
     """The live-view thread. ``start()``, ``stop()``; ``shown`` counts frames submitted.
 
-    newest: ``newest(after_seq, timeout_s) → Multiview | None`` (``Pipeline.newest``).
+    newest: ``newest(after_seq, timeout_s, fresh) → Multiview | None`` (``Pipeline.newest``).
     model: the live view's own trainer (an ``online.trainer.Trainer``; only ``predict`` and
         ``net`` are used), never the one that trains.
     weights: ``() → (step, model state dict) | None``: the newest weights the trainer published
@@ -116,6 +119,7 @@ class LiveView:
         self.rejected = 0  # sets that did not fit (DataError), skipped
         self.last_seq: int | None = None
         self.last_grab_ns: int | None = None
+        self.infer_times: collections.deque = collections.deque(maxlen=32)  # s per inference
         self.failed: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -163,16 +167,18 @@ class LiveView:
                 if wait > 0 and self._stop.wait(wait):
                     break
                 try:
-                    mv = self.newest(after_seq=self.last_seq, timeout_s=0.2)
+                    mv = self.newest(after_seq=self.last_seq, timeout_s=0.5, fresh=True)
                 except DataError as e:
                     self.rejected += 1
                     log.warning("live view: set skipped: %s", e)
                     continue
                 if mv is None:
                     continue
-                next_t = max(next_t + period, time.monotonic())
                 self.refresh()
                 self.show(mv)
+                # the next frame one period after this one was handed over, so it never waits
+                # in the stream for the stream's own rate limit (the same rate_hz)
+                next_t = time.monotonic() + period
         except BaseException as e:  # recorded: the daemon stops on it
             self.failed = e
             log.exception("live view: the thread failed")
@@ -183,9 +189,11 @@ class LiveView:
 
         self.last_seq = mv.seq
         batch = batch_of(mv)
+        t0 = time.monotonic()
         with torch.inference_mode():
             pred, log_sigma = predict_reference(self.model, downscale(batch, self.cfg.scale),
                                                 self.device)
+        self.infer_times.append(time.monotonic() - t0)
         disp, sig = pred[0], log_sigma[0]
         s = self.cfg.scale
         if s != 1:
@@ -215,5 +223,7 @@ class LiveView:
         ))
 
     def stats(self) -> dict[str, float]:
+        t = list(self.infer_times)
         return {"live_shown": float(self.shown), "live_refreshes": float(self.refreshes),
-                "live_rejected": float(self.rejected)}
+                "live_rejected": float(self.rejected),
+                "live_infer_s": statistics.median(t) if t else 0.0}

@@ -38,7 +38,7 @@ class SimSets:
         self.fail_first = fail_first
         self.calls = 0
 
-    def __call__(self, after_seq=None, timeout_s=0.0):
+    def __call__(self, after_seq=None, timeout_s=0.0, fresh=False):
         self.calls += 1
         if self.calls <= self.fail_first:
             raise DataError("scene 0: expected 64×128 rectified views, got 32×32")
@@ -144,7 +144,7 @@ def test_a_set_that_does_not_fit_is_skipped_and_stop_is_clean():
 
 
 def test_stop_returns_while_no_set_arrives():
-    def never(after_seq=None, timeout_s=0.0):
+    def never(after_seq=None, timeout_s=0.0, fresh=False):
         threading.Event().wait(timeout_s)
         return None
 

@@ -103,6 +103,21 @@ def test_pipeline_decodes_only_the_sets_its_consumers_take(tmp_path):
     assert again is viewed or again.seq > viewed.seq
 
 
+def test_newest_fresh_waits_for_a_set_grabbed_after_the_call(tmp_path):
+    rig = mjpg_rig(tmp_path, {"left": 0.0, "center": 2.0, "right": 4.0}, fps=40.0)
+    p = Pipeline(rig, require_rectified=False, take_hz=4.0)
+    p.start()
+    try:
+        assert wait_until(lambda: p.stats()["capture_out"] >= 5)
+        before = p._latest.seq  # the newest grabbed when the live view asks
+        fresh = p.newest(timeout_s=60.0, fresh=True)
+        stale = p.newest(after_seq=fresh.seq - 1)
+    finally:
+        p.stop()
+    assert fresh.seq > before  # not the set that was already waiting
+    assert stale.seq >= fresh.seq
+
+
 # -- decode at the scale the output needs ----------------------------------------------------
 RAW = (640, 480)
 

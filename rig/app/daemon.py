@@ -1,4 +1,6 @@
-"""The online daemon: capture pipeline → ring buffer → fine-tuning thread → Rerun stream.
+"""The online daemon: capture pipeline → ring buffer → fine-tuning thread → Rerun stream, and
+beside them the live view (:mod:`online.liveview`: the newest grabbed set → its own copy of the
+net → Rerun stream, never waiting for a training step).
 
 :class:`Daemon` wires the stages and runs the main thread's supervision loop: status to the
 log, ``STATUS=`` and ``WATCHDOG=1`` to systemd, scalars (capture fps, sync skew, drops, buffer
@@ -6,9 +8,9 @@ fill) to the viewer, and the stop conditions (``--steps``, ``--duration``, a sig
 training thread).
 
 Shutdown (first SIGTERM/SIGINT, or the bound reached) in this order: ``STOPPING=1``; stop
-capture; let the training thread finish its step; write the checkpoint; score the fixed
-evaluation scenes again when time allows (the start/end summary); flush and close the
-recording; exit 0 — all within ``stop_timeout_s`` (10 s, systemd's default TimeoutStopSec is
+capture; stop the live view; let the training thread finish its step; write the checkpoint;
+score the fixed evaluation scenes again when time allows (the start/end summary); flush and
+close the recording; exit 0 — all within ``stop_timeout_s`` (10 s, systemd's default TimeoutStopSec is
 90 s). A guard timer ends the process with status 1 if a stage hangs past the bound. A second
 signal exits at once (:class:`rig.app.signals.GracefulStop`).
 """

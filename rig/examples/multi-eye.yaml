@@ -43,6 +43,8 @@ rectify:
   height: 360
   crop_margin: 0.02
 buffer_capacity: 64
+buffer_take_hz: 5     # the buffer takes the newest set 5 times a second (the trainer needs far fewer);
+                      # the other sets of the 30 fps cameras are grabbed but never decoded
 finetune:
   train: {preset: small, crop: [256, 512], batch: 2, lr: 1.0e-4}
   loop: {checkpoint_dir: /var/lib/rigd/checkpoints, checkpoint_every: 100}
