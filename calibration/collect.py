@@ -25,6 +25,7 @@ from calibration.board import BoardDetection, BoardDetector, BoardSpec
 from calibration.extrinsics import choose_reference
 from capture.factory import make_source, sim_config
 from capture.multiview import Multiview
+from capture.recorder import image_hash, read_image_rgb
 from capture.sim_source import SimSource
 from capture.source import RigSource
 from rig.errors import DataError
@@ -115,7 +116,8 @@ def collect(cfg, board: BoardSpec, out_dir: Path, count: int = 20, max_frames: i
             progress: Callable[[str], None] | None = None) -> int:
     """Capture until ``count`` view sets are accepted (or ``max_frames`` captures); write them to
     ``out_dir/<view>/<NNN>.png``. Returns the number accepted; DataError if too few for a
-    calibration."""
+    calibration. A view set whose reference image is identical (content hash) to one already in
+    ``out_dir`` is never appended (warned once, counted on the progress line)."""
     if count < 1 or max_frames < 1:
         raise DataError(f"--collect: expected --count and --max-frames ≥ 1, got {count}, {max_frames}")
     source = source if source is not None else make_board_source(cfg, board)
@@ -127,6 +129,8 @@ def collect(cfg, board: BoardSpec, out_dir: Path, count: int = 20, max_frames: i
     coverage = Coverage()
     say = progress or (lambda s: (sys.stderr.write("\r" + s), sys.stderr.flush()))
     frames = 0
+    known: dict[str, str] | None = None  # reference-image hash → frame already in out_dir
+    duplicates = 0
     with source:
         while len(accepted_corners) < count and frames < max_frames:
             mv = source.capture()
@@ -134,11 +138,20 @@ def collect(cfg, board: BoardSpec, out_dir: Path, count: int = 20, max_frames: i
             if mv.rectified:
                 raise DataError("--collect: the rig delivers rectified images (ideal sim); "
                                 "calibration needs raw ones — set sim.output: raw")
+            ref = choose_reference(mv.views)
+            if known is None:
+                known = _known_hashes(out_dir / ref)
+            digest = image_hash(mv.images[ref])
+            if digest in known:
+                duplicates += 1
+                if duplicates == 1:
+                    log.warning("frame identical to %s already in %s: not appended (further "
+                                "identical frames are counted)", known[digest], out_dir / ref)
+                continue
             dets: dict[str, BoardDetection | None] = {v: detector.detect(mv.images[v])
                                                       for v in mv.views}
             for v, d in dets.items():
                 found[v] = found.get(v, 0) + (d is not None)
-            ref = choose_reference(mv.views)
             if all(d is not None for d in dets.values()) and _novel(
                     dets[ref], accepted_corners, mv.images[ref].shape):
                 accepted_corners.append(dets[ref].corners)
@@ -148,15 +161,32 @@ def collect(cfg, board: BoardSpec, out_dir: Path, count: int = 20, max_frames: i
                 for v, im in mv.images.items():
                     (out_dir / v).mkdir(exist_ok=True)
                     _write_png(out_dir / v / f"{name}.png", im)
+                known[digest] = f"{name}.png"
             per_cam = ", ".join(f"{v} {found.get(v, 0)}" for v in mv.views)
-            say(f"collect: accepted {len(accepted_corners)}/{count} of {frames} frames — board "
-                f"found: {per_cam} — {coverage.hint()}")
+            dup = f", {duplicates} identical to earlier ones skipped" if duplicates else ""
+            say(f"collect: accepted {len(accepted_corners)}/{count} of {frames} frames{dup} — "
+                f"board found: {per_cam} — {coverage.hint()}")
     if progress is None:
         sys.stderr.write("\n")
+    if duplicates:
+        log.warning("--collect: %d frame(s) identical to images already in %s were not appended",
+                    duplicates, out_dir)
+    if not accepted_corners and duplicates and start:
+        return 0  # nothing new, but the folder's own frames are there to calibrate on
     if not accepted_corners:
         raise DataError(f"--collect: the board was never seen by all cameras in {frames} frames; "
                         f"check --board and hold the board where every camera sees it whole")
     return len(accepted_corners)
+
+
+def _known_hashes(folder: Path) -> dict[str, str]:
+    """Content hash → file name of the images already in ``folder``."""
+    out: dict[str, str] = {}
+    for f in sorted(folder.glob("*.png")) if folder.is_dir() else []:
+        img = read_image_rgb(f)
+        if img is not None:
+            out.setdefault(image_hash(img), f.name)
+    return out
 
 
 def _novel(det: BoardDetection, accepted: list[np.ndarray], shape) -> bool:

@@ -18,7 +18,9 @@ The paper's layout (``<scene>/view0.png view1.png view2.png``, left to right) is
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
+import logging
 import os
 import shutil
 import time
@@ -39,6 +41,34 @@ GT_NAME = "disparity.png"
 TMP_PREFIX = ".tmp-"
 PAPER_VIEWS = ("left", "center", "right")  # view0, view1, view2
 FORMAT_VERSION = 1
+HASH_KEY = "center_hash"
+
+log = logging.getLogger("rigd.capture.recorder")
+
+
+def image_hash(image: np.ndarray) -> str:
+    """A content hash of an image's pixels (shape and dtype included): equal images, equal
+    hashes, however they were encoded on disk."""
+    img = np.ascontiguousarray(image)
+    h = hashlib.blake2b(f"{img.shape}|{img.dtype}|".encode(), digest_size=16)
+    h.update(img.data)
+    return h.hexdigest()
+
+
+def read_image_rgb(path: str | Path) -> np.ndarray | None:
+    """A PNG/JPEG as written by rigd (RGB for colour), or None when unreadable."""
+    if not Path(path).is_file():
+        return None
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is not None and img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
+
+
+def hash_view(views) -> str:
+    """The view a scene's content hash is taken of: the center, else the middle one."""
+    views = list(views)
+    return "center" if "center" in views else views[len(views) // 2]
 
 
 def _png(image: np.ndarray) -> bytes:
@@ -81,6 +111,7 @@ def scene_meta(mv: Multiview) -> dict:
         "has_gt": mv.gt_disparity is not None,
         "occlusion_views": sorted(mv.occlusion),
         "extra": mv.extra,
+        HASH_KEY: image_hash(mv.images[hash_view(mv.views)]),
     }
 
 
@@ -100,12 +131,18 @@ class SceneWriter:
 
     Raises DataError when ``out_dir`` is a file, cannot be created or written, or the disk fills
     up; the scene being written is then removed and every scene reported before stays intact.
+
+    dedupe: a scene whose center view is identical (content hash) to one already in ``out_dir``
+    (or written by this writer) is not written: :meth:`write` returns None and counts it in
+    ``duplicates``, with a warning the first time.
     """
 
-    def __init__(self, out_dir: str | Path):
+    def __init__(self, out_dir: str | Path, dedupe: bool = False):
         self.out_dir = Path(out_dir)
         self.written = 0
         self.bytes_written = 0
+        self.duplicates = 0
+        self._hashes: dict[str, str] | None = None
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise DataError(f"--out {str(self.out_dir)!r} is a file, not a folder; choose a folder path")
         try:
@@ -117,6 +154,30 @@ class SceneWriter:
         if not os.access(self.out_dir, os.W_OK | os.X_OK):
             raise DataError(f"--out {str(self.out_dir)!r} is not writable; fix its permissions or choose another folder")
         self._sweep_stale_tmp()
+        if dedupe:
+            self._hashes = self._existing_hashes()
+
+    def _existing_hashes(self) -> dict[str, str]:
+        """center-view hash → scene name, of the scenes already in ``out_dir`` (from meta.json,
+        else by reading the center view)."""
+        hashes: dict[str, str] = {}
+        for p in sorted(self.out_dir.iterdir()):
+            if not is_scene(p):
+                continue
+            digest = None
+            try:
+                meta = json.loads((p / META).read_text(encoding="utf-8"))
+                digest = meta.get(HASH_KEY) if isinstance(meta, dict) else None
+                views = meta.get("views") if isinstance(meta, dict) else None
+                if not digest and isinstance(views, list) and views:
+                    img = read_image_rgb(p / f"{hash_view(views)}.png")
+                    digest = image_hash(img) if img is not None else None
+            except (OSError, ValueError):
+                img = read_image_rgb(p / "view1.png")  # the paper's layout: view1 is the center
+                digest = image_hash(img) if img is not None else None
+            if digest:
+                hashes.setdefault(digest, p.name)
+        return hashes
 
     def _sweep_stale_tmp(self) -> None:
         # Leftovers of a killed run: never complete, never reported, safe to drop.
@@ -128,8 +189,19 @@ class SceneWriter:
         ms = int((mv.wall_time % 1) * 1000)
         return f"{stamp}-{ms:03d}-{mv.seq:06d}"
 
-    def write(self, mv: Multiview) -> Path:
-        """Write one scene; return its final folder once it is durable on disk."""
+    def write(self, mv: Multiview) -> Path | None:
+        """Write one scene; return its final folder once it is durable on disk (None: a
+        duplicate, not written; only with ``dedupe``)."""
+        if self._hashes is not None:
+            digest = image_hash(mv.images[hash_view(mv.views)])
+            same = self._hashes.get(digest)
+            if same is not None:
+                self.duplicates += 1
+                (log.warning if self.duplicates == 1 else log.debug)(
+                    "scene identical to %s already in %s (same center view): not written%s",
+                    same, self.out_dir, "; further duplicates are counted in the summary"
+                    if self.duplicates == 1 else "")
+                return None
         sid = self.scene_id(mv)
         final = self.out_dir / sid
         n = 1
@@ -158,6 +230,8 @@ class SceneWriter:
             ) from None
         self.written += 1
         self.bytes_written += sum(len(d) for _, d in files)
+        if self._hashes is not None:
+            self._hashes[digest] = final.name
         return final
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -27,7 +28,9 @@ def test_no_file_is_the_sim_rig():
     cfg = load_rig(None)
     assert isinstance(cfg, RigConfig) and cfg.kind == "sim" and cfg.name == "built-in sim"
     example = load_rig(EXAMPLES / "sim.yaml")
-    assert cfg.finetune == example.finetune and cfg.sim == example.sim  # one source of truth
+    assert cfg.finetune == example.finetune  # one source of truth
+    assert dataclasses.replace(cfg.sim, seed=0) == dataclasses.replace(example.sim, seed=0)
+    assert cfg.sim_seed_drawn and example.sim_seed_drawn  # a fresh seed per run
 
 
 def _err(data) -> str:

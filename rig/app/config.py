@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import logging
+import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -31,6 +33,8 @@ from online.trainer import TrainConfig
 from rig.configfile import POSITIVE, build, read_yaml, setting
 from rig.errors import ConfigError
 from rig.views import VIEW_NAMES
+
+log = logging.getLogger("rigd.app.config")
 
 RIG_KINDS = ("sim", "multi-eye", "moving-eye")
 
@@ -76,6 +80,8 @@ class RigConfig:
     finetune: FinetuneConfig = setting(factory=FinetuneConfig)
     rerun: StreamConfig = setting(factory=StreamConfig)
     source_path: str | None = setting(None, derived="the file the rig was loaded from")
+    sim_seed_drawn: bool = setting(False, derived="True when sim.seed was not set: a fresh one "
+                                   "is drawn per run")
 
 
 def _validate_rig(cfg: RigConfig, base: Path | None) -> None:
@@ -126,7 +132,22 @@ def parse_rig(data: Any, base: Path | None = None) -> RigConfig:
         raise ConfigError(f"rig file: expected a mapping of keys, got {type(data).__name__}")
     cfg = build(RigConfig, data, "")
     _validate_rig(cfg, base)
+    sim = (data or {}).get("sim")
+    if not (isinstance(sim, dict) and "seed" in sim):
+        # No seed in the file: a fresh one per run, so that repeated captures do not repeat the
+        # same scenes (a file that sets sim.seed gets exactly that run again).
+        cfg.sim = dataclasses.replace(cfg.sim, seed=secrets.randbelow(2**31))
+        cfg.sim_seed_drawn = True
     return cfg
+
+
+def log_sim_seed(cfg: RigConfig) -> None:
+    """Say once which seed the sim runs on (it is also in each scene's meta.json)."""
+    if cfg.sim_seed_drawn:
+        log.info("sim seed %d (drawn for this run; set sim.seed: %d in the rig file to repeat it)",
+                 cfg.sim.seed, cfg.sim.seed)
+    else:
+        log.info("sim seed %d (from the rig file)", cfg.sim.seed)
 
 
 BUILTIN_SIM = Path(__file__).resolve().parents[1] / "examples" / "sim.yaml"

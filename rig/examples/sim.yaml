@@ -8,7 +8,7 @@ sim:
   focal_px: 560.0
   fps: 10.0
   output: ideal      # ideal = already rectified; raw = per-camera intrinsics, distortion, pose error
-  seed: 0
+  # seed: 0         # unset: a fresh seed per run (logged, and in each scene's meta.json); set it to repeat a run
 rectify:
   width: 640
   height: 480

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     a slow disk drops (and counts) scenes instead of stalling the cameras. Tells systemd
     READY=1 / STATUS= / WATCHDOG=1 / STOPPING=1 when run as a Type=notify service."""
     from capture.recorder import SceneWriter
-    from rig.app.config import load_rig
+    from rig.app.config import load_rig, log_sim_seed
     from rig.paths import check_output_dir
 
     if args.scenes is not None and args.scenes <= 0:
@@ -60,7 +60,9 @@ def run(args: argparse.Namespace) -> int:
     created = not Path(args.out).exists()
     if args.rig is None:
         log.info("no --rig given: using the built-in simulated rig")
-    writer = SceneWriter(args.out)
+    if cfg.kind == "sim":
+        log_sim_seed(cfg)
+    writer = SceneWriter(args.out, dedupe=True)
     try:
         return _capture(args, cfg, writer)
     finally:
@@ -101,6 +103,8 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
                 failure.append(e)
                 enough.set()
                 return
+        if path is None:
+            return  # identical to a scene already there: warned once, counted in the summary
         log.debug("scene written: %s", path)
         _progress(writer.written, args.scenes, t0, writer.bytes_written, args.quiet)
         if args.scenes is not None and writer.written >= args.scenes:
@@ -144,6 +148,8 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
         f"captured {writer.written} scene(s) to {args.out} in {dt:.1f} s "
         f"({writer.bytes_written / 1e6:.1f} MB, {writer.written / max(dt, 1e-9):.2f} scenes/s){why}"
         + (f"; {dropped} scene(s) dropped (the disk was slower than the rig)" if dropped else "")
+        + (f"; {writer.duplicates} duplicate scene(s) not written (identical to one already "
+           f"there)" if writer.duplicates else "")
     )
     if pipe.failed is not None:
         log.error("capture stopped: a pipeline stage failed (%s: %s)", type(pipe.failed).__name__,

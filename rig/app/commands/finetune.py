@@ -79,7 +79,7 @@ def stream_config(rerun_args: list[str] | None, cfg):
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.app.config import load_rig
+    from rig.app.config import load_rig, log_sim_seed
     from rig.app.daemon import Daemon, DaemonOptions
     from rig.app.signals import GracefulStop
 
@@ -92,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
     preflight(args, cfg, stream)
     if args.rig is None and args.live:
         log.info("no --rig given: using the built-in simulated rig")
+    if args.live and cfg.kind == "sim":
+        log_sim_seed(cfg)
     opts = DaemonOptions(
         checkpoint=args.checkpoint, checkpoint_dir=args.checkpoint_dir, steps=args.steps,
         duration_s=args.duration, data_dir=args.data, record_dir=args.record, stream=stream,
