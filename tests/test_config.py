@@ -84,7 +84,7 @@ def test_kind_needs():
 
 def test_missing_calibration_file(tmp_path):
     f = tmp_path / "rig.yaml"
-    f.write_text("kind: sim\ncalibration: nope.yaml\n")
+    f.write_text("kind: sim\nsim: {output: raw}\ncalibration: nope.yaml\n")
     with pytest.raises(ConfigError, match=r"calibration: file .*nope.yaml' not found; run `rigd calibrate`"):
         load_rig(f)
     (tmp_path / "nope.yaml").write_text("x: 1\n")

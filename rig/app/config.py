@@ -115,6 +115,11 @@ def _validate_rig(cfg: RigConfig, base: Path | None) -> None:
                 )
         if cfg.rail.backend == "grbl" and not cfg.rail.port:
             raise ConfigError("rail.port: the grbl backend needs a serial port or pyserial URL, got nothing")
+    if cfg.calibration and cfg.kind == "sim" and cfg.sim.output == "ideal":
+        raise ConfigError(
+            "calibration: the ideal sim (sim.output: ideal) renders rectified views and would "
+            "ignore it; remove calibration: or set sim.output: raw to rectify the raw sim cameras"
+        )
     if cfg.calibration:
         p = Path(cfg.calibration)
         if not p.is_absolute() and base is not None:
@@ -162,6 +167,12 @@ def load_rig(path: str | Path | None) -> RigConfig:
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"rig file {str(p)!r} not found; pass an existing YAML file or omit --rig for the sim rig")
-    cfg = parse_rig(read_yaml(p, "rig file"), base=p.parent)
+    data = read_yaml(p, "rig file")
+    if data is None:  # nothing but blanks and comments: running it as the sim would surprise
+        raise ConfigError(
+            f"rig file {str(p)!r} is empty; copy rig/examples/sim.yaml, multi-eye.yaml or "
+            f"moving-eye.yaml and edit it, or omit --rig for the built-in sim"
+        )
+    cfg = parse_rig(data, base=p.parent)
     cfg.source_path = str(p)
     return cfg

@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from calibration.pipeline import calibrate_rig, detect_views
     from calibration.rectify import Rectifier
     from calibration.report import build_report, format_report, preview_image, save_report
-    from rig.app.config import load_rig
+    from rig.app.config import load_rig, log_sim_seed
     from rig.views import rig_order
 
     board = parse_board(args.board)
@@ -129,7 +129,11 @@ def run(args: argparse.Namespace) -> int:
         from calibration.collect import collect
 
         if cfg is None:  # live capture needs a rig: the built-in sim (raw cameras, board shown)
+            log.info("no --rig given: collecting from the built-in simulated rig (its raw "
+                     "cameras showing the board); pass --rig FILE for your cameras")
             cfg = load_rig(None)
+        if cfg.kind == "sim":
+            log_sim_seed(cfg)
         collect(cfg, board, Path(args.images), count=args.count, max_frames=args.max_frames)
     folders = list_image_folders(args.images)
     kind = "moving-eye" if args.moving_eye or (cfg is not None and cfg.kind == "moving-eye") \
