@@ -77,6 +77,11 @@ class StreamConfig:
 
     sink: Literal["none", "save", "connect", "serve"] = "none"
     path: str = "rigd.rrd"  # for sink = save
+    # sink = save: a new file NAME-0001.rrd, NAME-0002.rrd … at this size / age; keep the newest N
+    # (online.rrd_rotation); unset: one file, unbounded
+    rotate_mb: float | None = setting(None, POSITIVE)
+    rotate_minutes: float | None = setting(None, POSITIVE)
+    keep: int | None = setting(None, POSITIVE)
     url: str = "rerun+http://127.0.0.1:9876/proxy"  # for sink = connect
     bind: str = "127.0.0.1"  # for sink = serve: loopback unless configured
     port: int = setting(9876, POSITIVE)
@@ -103,6 +108,9 @@ class StreamConfig:
             raise ConfigError(f"rerun sink: expected one of {list(SINKS)}, got {self.sink!r}")
         if self.queue_size < 1:
             raise ConfigError(f"rerun queue size: expected ≥ 1, got {self.queue_size}")
+        if self.keep is not None and self.rotate_mb is None and self.rotate_minutes is None:
+            raise ConfigError("rerun.keep: only applies to rotated recordings; set rerun.rotate_mb "
+                              "and/or rerun.rotate_minutes too, or remove keep")
 
 
 @dataclass
@@ -225,6 +233,7 @@ class RerunStream:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._rec = None
+        self._rotation = None  # online.rrd_rotation.RotatingFile when a save sink rotates
         self._viewer: RerunServer | None = None
         self._connected = False
         self._last_probe = 0.0
@@ -250,10 +259,18 @@ class RerunStream:
         self._rec = rr.RecordingStream(self.cfg.app_id, recording_id=self.cfg.recording_id,
                                        batcher_config=self._batcher())
         if self.cfg.sink == "save":
+            path = self.cfg.path
+            if self.cfg.rotate_mb is not None or self.cfg.rotate_minutes is not None:
+                from online.rrd_rotation import RotatingFile
+
+                self._rotation = RotatingFile(path, self.cfg.rotate_mb, self.cfg.rotate_minutes,
+                                              self.cfg.keep)
+                path = str(self._rotation.next())
             # The blueprint must go to save(): one given only to init() is not written.
-            self._rec.save(self.cfg.path, default_blueprint=default_blueprint(self.cfg.views))
+            self._rec.save(path, default_blueprint=default_blueprint(self.cfg.views))
             self._connected = True
-            log.info("rerun: recording to %s", self.cfg.path)
+            log.info("rerun: recording to %s%s", path, "" if self._rotation is None else
+                     f" (rotating: {_rotation_text(self.cfg)})")
         elif self.cfg.sink == "serve":
             self._launch_viewer()
         elif self.cfg.sink == "connect":
@@ -385,7 +402,10 @@ class RerunStream:
         )
 
     def _check_link(self) -> None:
-        """For network sinks: probe the viewer; connect when it appears, mark it gone when not."""
+        """For network sinks: probe the viewer; connect when it appears, mark it gone when not.
+        For a rotating save sink: move to the next file when the current one is due."""
+        if self._rotation is not None and self._rotation.due():
+            self._rotate()
         if self.cfg.sink not in ("connect", "serve"):
             return
         now = time.monotonic()
@@ -403,6 +423,14 @@ class RerunStream:
             self._connected = False
             self.disconnects += 1
             log.warning("rerun: viewer at %s gone; dropping frames until it is back", self.cfg.url)
+
+    def _rotate(self) -> None:
+        """The save sink's next file; the previous one is flushed and finished by the SDK."""
+        path = self._rotation.next()
+        self._rec.save(str(path), default_blueprint=default_blueprint(self.cfg.views))
+        self._last_camera = None  # each file gets its own static data
+        self._rotation.rotations += 1
+        log.info("rerun: recording to %s (file %d of this run)", path, self._rotation.rotations + 1)
 
     # -- the thread ----------------------------------------------------------------------------
     def _run(self) -> None:
@@ -510,6 +538,13 @@ class RerunStream:
         self.last_log_ns = time.monotonic_ns()
         if f.grab_ns is not None and f.images:
             self.last_latency_s = (self.last_log_ns - f.grab_ns) / 1e9
+
+
+def _rotation_text(cfg: StreamConfig) -> str:
+    parts = [f"{cfg.rotate_mb:g} MB" if cfg.rotate_mb is not None else None,
+             f"{cfg.rotate_minutes:g} min" if cfg.rotate_minutes is not None else None]
+    keep = f", keeping the newest {cfg.keep}" if cfg.keep is not None else ", keeping all"
+    return "a new file every " + " or ".join(x for x in parts if x) + keep
 
 
 def _quiet_disconnect(rec) -> None:
