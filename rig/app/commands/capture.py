@@ -95,7 +95,9 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
 
     def record(mv):
         with lock:  # exactly --scenes N, however many the pipeline still holds at the end
-            if failure or (args.scenes is not None and writer.written >= args.scenes):
+            # N counts the sets captured: a duplicate (a looping recording's second lap) is one
+            # too, or a folder that already holds every frame of a recording would never fill
+            if failure or (args.scenes is not None and taken() >= args.scenes):
                 return
             try:
                 path = writer.write(mv)
@@ -103,12 +105,14 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
                 failure.append(e)
                 enough.set()
                 return
-        if path is None:
-            return  # identical to a scene already there: warned once, counted in the summary
-        log.debug("scene written: %s", path)
-        _progress(writer.written, args.scenes, t0, writer.bytes_written, args.quiet)
-        if args.scenes is not None and writer.written >= args.scenes:
+        if path is not None:  # None: identical to a scene already there (counted, warned once)
+            log.debug("scene written: %s", path)
+            _progress(writer.written, args.scenes, t0, writer.bytes_written, args.quiet)
+        if args.scenes is not None and taken() >= args.scenes:
             enough.set()
+
+    def taken() -> int:
+        return writer.written + writer.duplicates
 
     pipe = Pipeline(source, rectifier=rectifier, record=record, record_queue=16,
                     require_rectified=False)
