@@ -568,7 +568,7 @@ def section_training(ctx) -> dict:
                                                     [r["val_sim"]["epe"] for r in vals]),
                              "Middlebury EPE": ([r["step"] for r in vals],
                                                 [r["val_real"]["epe"] for r in vals])},
-                            "Default weights: validation EPE (px; never used for training)",
+                            "Default weights: validation EPE (px; ground truth never used in training)",
                             "optimizer step", "EPE px", size=(820, 440))
     lines = ["| steps | photometric | proxy px | mutual gate: both confident / one / none | "
              "val sim EPE | val Middlebury EPE |", "|---|---:|---:|---:|---:|---:|"]
