@@ -636,7 +636,7 @@ def section_bench(ctx) -> dict:
                          f"{lv['ratio vs isolated']:.2f} |")
             lines.append(f"| bench_live_loop | inference s / grab→Rerun log s / capture fps | "
                          f"{iso['inference s']:.2f} / {lv['grab→log median s']:.2f} / "
-                         f"{lv['capture fps']} | | |")
+                         f"{float(lv['capture fps']):.1f} | | |")
     rect = load("bench_rectify")
     if rect:
         lines.append(f"| bench_rectify | rectify stage / bare remap (3×1080p) | "
