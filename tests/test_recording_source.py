@@ -63,6 +63,7 @@ def test_a_looping_recording_plays_on(tmp_path):
     rig = _rig(tmp_path, 6, loop=True)
     p = _capture(tmp_path, "--rig", str(rig), "--out", "out", "--scenes", "10")
     assert p.returncode == 0, p.stderr
-    # the second lap repeats the first: its sets count towards --scenes but are not written again
+    # the later laps repeat the first: never written again, and after 50 identical captures in
+    # a row the run stops instead of waiting forever for --scenes 10 distinct scenes
     assert "captured 6 scene(s)" in p.stdout and "recording ended" not in p.stdout, p.stdout
-    assert "4 duplicate scene(s) not written" in p.stdout, p.stdout
+    assert "50 captures in a row were identical" in p.stdout, p.stdout

@@ -43,6 +43,10 @@ def _progress(n: int, total: int | None, t0: float, nbytes: int, quiet: bool) ->
     sys.stderr.flush()
 
 
+# captures in a row identical to recorded scenes after which nothing new is expected
+MAX_REPEATS = 50
+
+
 def run(args: argparse.Namespace) -> int:
     """Capture through the daemon's pipeline: source → rectify → recorder, one thread each, so
     a slow disk drops (and counts) scenes instead of stalling the cameras. Tells systemd
@@ -95,9 +99,7 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
 
     def record(mv):
         with lock:  # exactly --scenes N, however many the pipeline still holds at the end
-            # N counts the sets captured: a duplicate (a looping recording's second lap) is one
-            # too, or a folder that already holds every frame of a recording would never fill
-            if failure or (args.scenes is not None and taken() >= args.scenes):
+            if failure or (args.scenes is not None and writer.written >= args.scenes):
                 return
             try:
                 path = writer.write(mv)
@@ -105,14 +107,18 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
                 failure.append(e)
                 enough.set()
                 return
-        if path is not None:  # None: identical to a scene already there (counted, warned once)
-            log.debug("scene written: %s", path)
-            _progress(writer.written, args.scenes, t0, writer.bytes_written, args.quiet)
-        if args.scenes is not None and taken() >= args.scenes:
+        if path is None:  # identical to a scene already there (counted, warned once)
+            repeats[0] += 1
+            if repeats[0] >= MAX_REPEATS:  # a looping recording's later laps, a frozen scene:
+                enough.set()  # nothing new will come, so --scenes N would never be reached
+            return
+        repeats[0] = 0
+        log.debug("scene written: %s", path)
+        _progress(writer.written, args.scenes, t0, writer.bytes_written, args.quiet)
+        if args.scenes is not None and writer.written >= args.scenes:
             enough.set()
 
-    def taken() -> int:
-        return writer.written + writer.duplicates
+    repeats = [0]  # duplicates in a row
 
     pipe = Pipeline(source, rectifier=rectifier, record=record, record_queue=16,
                     require_rectified=False)
@@ -147,6 +153,9 @@ def _capture(args: argparse.Namespace, cfg, writer) -> int:
         why = " (recording stopped: see the error)"
     elif pipe.ended and not stop.signal_name:
         why = f" (the recording ended: {pipe.ended})"
+    elif repeats[0] >= MAX_REPEATS and not stop.signal_name:
+        why = (f" (stopped: {MAX_REPEATS} captures in a row were identical to scenes already "
+               "recorded — a looping recording or a frozen scene)")
     dropped = 0 if failure else int(st["dropped_before_record"] + st["dropped_before_rectify"])
     print(
         f"captured {writer.written} scene(s) to {args.out} in {dt:.1f} s "
