@@ -12,6 +12,17 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def shared_data_dir() -> Path | None:
+    """The shared real data (Middlebury, KITTI): ``$RIGD_DATA`` if it is a folder, else
+    ``../shared/data`` beside the repository, else None (the caller skips those sets)."""
+    env = os.environ.get("RIGD_DATA")
+    root = Path(__file__).resolve().parent.parent
+    for p in ([Path(env)] if env else []) + [root.parent / "shared" / "data"]:
+        if p.is_dir():
+            return p
+    return None
+
+
 def time_it(fn: Callable[[], object], repeat: int, warmup: int = 1) -> dict[str, float]:
     """Median / min / mean seconds of ``repeat`` calls after ``warmup`` calls."""
     for _ in range(warmup):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks.common import shared_data_dir
 from capture.multiview import Multiview
 from online.adapt import AdaptConfig, ProxiedScene, adapt
 from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
@@ -37,14 +37,6 @@ from online.trainer import TrainConfig, Trainer
 ROOT = Path(__file__).resolve().parent.parent
 SIM_SEED, HARD_SEED = 4242, 4243  # never used in training (benchmarks/train_default.py)
 MAX_DISP = 64
-
-
-def shared_data() -> Path | None:
-    env = os.environ.get("RIGD_DATA")
-    for p in ([Path(env)] if env else []) + [ROOT.parent / "shared" / "data"]:
-        if p.is_dir():
-            return p
-    return None
 
 
 # ------------------------------------------------------------------------------- sets
@@ -225,7 +217,7 @@ def run(quick: bool = False, weights: Path = DEFAULT_WEIGHTS, lr: float = 1e-4,
     results = []
     sets = [("sim (seed 4242)", lambda: sim_set(SIM_SEED, n_sim, False, size), None, False),
             ("hard sim (seed 4243)", lambda: sim_set(HARD_SEED, n_sim, True, size), short, False)]
-    data = shared_data()
+    data = shared_data_dir()
     if data is not None:
         sets.append(("Middlebury triplets", lambda: middlebury_set(data, 2 if quick else 0),
                      acfg, True))

@@ -20,21 +20,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from benchmarks.common import shared_data_dir
 from online.adapt import ProxiedScene, sample_batch
 from online.checkpoint import load_checkpoint, save_checkpoint
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
 from online.trainer import TrainConfig, Trainer
-
-SHARED = Path(os.environ.get("RIGD_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 def scene_from_multiview(mv, name: str, max_disp: int = 64) -> ProxiedScene:
@@ -70,10 +68,11 @@ def real_triplets(step: int) -> list[ProxiedScene]:
     """The shared Middlebury triplets (views ``step`` apart); GT kept for validation only."""
     from capture.datasets import load_middlebury, middlebury_scenes
 
-    if not SHARED.is_dir():
+    root = shared_data_dir()
+    if root is None:
         return []
     out = []
-    for d in middlebury_scenes(SHARED):
+    for d in middlebury_scenes(root):
         try:
             mv = load_middlebury(d, step=step)
         except Exception:  # noqa: BLE001 — a scene without views that far apart

@@ -24,7 +24,7 @@ import torch
 from capture.multiview import Multiview
 from online.multiscopic import LossConfig, multiscopic_loss
 from online.network import match_many
-from online.proxy import ProxyConfig, multiscopic_proxy
+from online.proxy import ProxyConfig, multiview_proxy
 
 log = logging.getLogger("rigd.online.adapt")
 
@@ -46,7 +46,7 @@ class ProxiedScene:
         views = [v for v in ("left", "center", "right") if v in mv.images]
         images = {v: np.ascontiguousarray(mv.images[v]) for v in views}
         scales = {v: (float(mv.scale(v)) if v != "center" else 1.0) for v in views}
-        proxy, keep = multiscopic_proxy(images, scales, cfg or ProxyConfig())
+        proxy, keep = multiview_proxy(mv, cfg)
         return cls(name, images, scales, proxy, keep)
 
     @property

@@ -17,7 +17,7 @@ from torch.utils.data import Dataset
 
 from capture.multiview import Multiview
 from capture.recorder import find_scenes, read_scene
-from online.proxy import ProxyConfig, multiscopic_proxy
+from online.proxy import ProxyConfig, multiview_proxy
 from rig.errors import DataError
 
 
@@ -103,10 +103,7 @@ class SceneDataset(Dataset):
 
     def _proxy_of(self, i: int, mv: Multiview) -> tuple[torch.Tensor, torch.Tensor]:
         if i not in self._proxies:
-            views = [v for v in self.views if v in ("left", "center", "right")]
-            proxy, keep = multiscopic_proxy({v: mv.images[v] for v in views},
-                                            {v: float(mv.scale(v)) for v in views if v != "center"},
-                                            self.proxy)
+            proxy, keep = multiview_proxy(mv, self.proxy)
             self._proxies[i] = (torch.from_numpy(proxy)[None], torch.from_numpy(keep)[None])
         return self._proxies[i]
 

@@ -102,6 +102,15 @@ def _reliable(keep: np.ndarray, center: np.ndarray, cfg: ProxyConfig) -> np.ndar
     return keep
 
 
+def multiview_proxy(mv, cfg: ProxyConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`multiscopic_proxy` of a ``capture.multiview.Multiview``'s left/center/right views
+    with their baseline scales."""
+    views = [v for v in ("left", "center", "right") if v in mv.images]
+    return multiscopic_proxy({v: mv.images[v] for v in views},
+                             {v: float(mv.scale(v)) for v in views if v != "center"},
+                             cfg or ProxyConfig())
+
+
 def proxy_stats(proxy: np.ndarray, keep: np.ndarray, gt: np.ndarray | None) -> dict[str, float]:
     """Density (fraction of pixels kept) and, against ground truth where it is known (> 0),
     the proxy's EPE and Bad-1 (% of kept pixels off by > 1 px)."""

@@ -382,16 +382,10 @@ def _proxy_annotator(tcfg):
     pair's left–right-checked map."""
     if tcfg.loss.w_proxy <= 0:
         return None
-    from online.proxy import ProxyConfig, multiscopic_proxy
+    from online.proxy import ProxyConfig, multiview_proxy
 
     cfg = ProxyConfig(max_disp=tcfg.net_preset().max_disp)
-
-    def annotate(mv: Multiview):
-        views = [v for v in ("left", "center", "right") if v in mv.images]
-        return multiscopic_proxy({v: mv.images[v] for v in views},
-                                 {v: float(mv.scale(v)) for v in views if v != "center"}, cfg)
-
-    return annotate
+    return lambda mv: multiview_proxy(mv, cfg)
 
 
 def _hard_exit(bound: float) -> None:
