@@ -123,6 +123,9 @@ def main(argv=None) -> int:
                     help="share of stage-2 batches drawn from the real triplets alone (their "
                          "ground truth unused); 0 = sampled with the sim scenes by count")
     ap.add_argument("--real-from", type=int, default=0, help="first step of --real-fraction")
+    ap.add_argument("--schedule-from", type=int, default=0,
+                    help="step where the warm-up + cosine schedule starts (the --init weights' "
+                         "step for a continuation run; repeat it with --resume)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -139,7 +142,9 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     real1, real2 = real_triplets(1), real_triplets(2)
     val_sim = sim_scenes(6, 640, 480, 560.0, seed=777, hard=False)
-    stage1 = sim_scenes(300, 320, 240, 280.0, seed=3, hard=False) + real1
+    # a continuation run that starts in stage 2 never draws from stage 1
+    stage1 = (sim_scenes(300, 320, 240, 280.0, seed=3, hard=False) + real1
+              if trainer.step_count < args.stage2_at else [])
     print(f"scenes ready in {time.monotonic() - t0:.0f} s: stage1 {len(stage1)}, real "
           f"{len(real1)}+{len(real2)}", flush=True)
     for s in real1 + real2 + val_sim[:2]:
@@ -161,7 +166,7 @@ def main(argv=None) -> int:
         if (step >= max(args.stage2_at, args.real_from) and real1
                 and rng.random() < args.real_fraction):
             scenes = real1 + real2
-        lr = lr_at(step, args.steps, args.lr, args.lr_min)
+        lr = lr_at(step - args.schedule_from, args.steps - args.schedule_from, args.lr, args.lr_min)
         for g in trainer.optimizer.param_groups:
             g["lr"] = lr
         t = time.monotonic()

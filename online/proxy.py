@@ -6,8 +6,17 @@ with a view on each side of the center gives two independent maps of the SAME ce
 
     D_r  = SGBM(center → right)                                    (px of the right baseline)
     D_l  = mirror(SGBM(mirror(center) → mirror(left)))             (px of the left baseline)
-    keep = LR-valid(D_r) ∧ LR-valid(D_l) ∧ |D_r / s_r − D_l / s_l| ≤ tol      (reference px)
-    proxy = (D_r / s_r + D_l / s_l) / 2  on ``keep``, 0 elsewhere
+    both  = LR-valid(D_r) ∧ LR-valid(D_l) ∧ |D_r / s_r − D_l / s_l| ≤ tol      (reference px)
+    one   = LR-valid(D_r) xor LR-valid(D_l)                      (``one_sided``, the default)
+    proxy = (D_r / s_r + D_l / s_l) / 2 on ``both``, the valid side's value on ``one``, 0 else
+
+A pixel that passes one pair's left–right check and fails the other's is, in the common case,
+occluded in the failing side view (a background strip beside a foreground edge is hidden in
+the right view on one side of the object and in the left view on the other) — or lies in the
+strip that side's SGBM never searches (its first ``max_disp`` columns). The valid side's value
+is then the label a two-camera rig never gets: measured on 8 ideal-sim scenes (seed 4242)
+these pixels are 23 % of the image at EPE 0.24 px, and cover 74 % of the occluded pixels,
+where the net trained on the cross-checked pixels alone was off by > 2 px on 62 %.
 
 A wrong SGBM match (a repeated pattern, a textureless patch, an occlusion on one side) rarely
 lands on the same wrong disparity from the other side, so the agreement mask keeps what both
@@ -37,6 +46,8 @@ class ProxyConfig:
     min_texture_std: grey-level std (9×9 box, 0–255) below which a pixel is dropped: where
     there is no texture both pairs can agree on the same wrong fill. erode: px of erosion of
     the kept mask (isolated pixels and the rims of SGBM's speckle-filtered blobs go).
+    one_sided: also keep the pixels where exactly one pair passes its left–right check (that
+    pair's value; see the module docstring); False = the cross-checked pixels only.
     Measured on 4 hard-sim scenes (seed 4243): Bad-1 of the kept pixels 15.7 % → 8.2 %,
     density 43 → 35 %; ideal sim 0.37 → 0.11 %; Middlebury 0.78 → 0.69 % at density 69 → 52 %.
     """
@@ -46,6 +57,7 @@ class ProxyConfig:
     block: int = 5
     min_texture_std: float = 3.0
     erode: int = 1
+    one_sided: bool = True
 
 
 def sgbm_left(center: np.ndarray, left: np.ndarray, max_disp: int, block: int = 5) -> np.ndarray:
@@ -85,8 +97,10 @@ def multiscopic_proxy(images: dict[str, np.ndarray], scales: dict[str, float],
         ok = _reliable(ok, center, cfg)
         return np.where(ok, d, 0.0).astype(np.float32), ok
     (dr, okr), (dl, okl) = maps
-    keep = _reliable(okr & okl & (np.abs(dr - dl) <= cfg.tolerance_px), center, cfg)
-    proxy = np.where(keep, 0.5 * (dr + dl), 0.0).astype(np.float32)
+    both = okr & okl & (np.abs(dr - dl) <= cfg.tolerance_px)
+    keep = _reliable(both | (okr ^ okl) if cfg.one_sided else both, center, cfg)
+    value = np.where(both, 0.5 * (dr + dl), np.where(okr, dr, dl))
+    proxy = np.where(keep, value, 0.0).astype(np.float32)
     return proxy, keep
 
 

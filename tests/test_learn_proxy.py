@@ -58,13 +58,61 @@ def test_pixels_where_the_pairs_disagree_are_masked():
     from online.sgbm import sgbm_disparity
 
     right_only = sgbm_disparity(images["center"], images["right"], 32, fill=False) > 0
-    proxy, keep = multiscopic_proxy(images, {"left": 1.0, "right": 1.0}, ProxyConfig(max_disp=32))
+    # cross-checked pixels only: a pixel the left pair's LR check throws out is not kept
+    # from the right pair alone (the one-sided labels have their own test below)
+    cfg = ProxyConfig(max_disp=32, one_sided=False)
+    proxy, keep = multiscopic_proxy(images, {"left": 1.0, "right": 1.0}, cfg)
     # the patch in the center frame: left(u + 7) covers u ∈ [33, 103)
     patch = np.zeros_like(keep)
     patch[34:66, 40:100] = True
     assert right_only[patch].mean() > 0.8  # a pair alone would have kept these pixels
     assert keep[patch].mean() < 0.2
     assert keep[~patch].mean() > 0.4
+
+
+def _occluder_rig(h: int = 96, w: int = 192, d_bg: int = 4, d_fg: int = 16):
+    """A textured background plane at ``d_bg`` behind a textured foreground bar at ``d_fg``
+    (reference px, both baselines 1): I_v(u) = I_c(u + s_v·d) per layer, s_r = +1,
+    s_l = −1, with the bar drawn over the background in every view. Returns the views, the
+    center's ground truth and the background strips hidden in the right / left view."""
+    bg, fg = _texture(h, w + 64, seed=1), _texture(h, 64, seed=2)
+    x0, x1 = 80, 120  # the bar's columns in the center view
+    views, gt = {}, None
+    for name, s in (("left", -1), ("center", 0), ("right", 1)):
+        img = bg[:, 32 + s * d_bg:32 + s * d_bg + w].copy()
+        a, b = x0 - s * d_fg, x1 - s * d_fg
+        img[:, a:b] = fg[:, :x1 - x0]
+        views[name] = img
+        if s == 0:
+            gt = np.full((h, w), float(d_bg), np.float32)
+            gt[:, x0:x1] = d_fg
+    # a center pixel u sees the right view at u − d: the background just left of the bar
+    # (u ∈ [x0 − (d_fg − d_bg), x0)) lands under the bar there, and symmetrically on the right
+    # side of the bar for the left view
+    hidden_r = np.zeros((h, w), bool)
+    hidden_r[:, x0 - (d_fg - d_bg):x0] = True
+    hidden_l = np.zeros((h, w), bool)
+    hidden_l[:, x1:x1 + (d_fg - d_bg)] = True
+    return views, gt, hidden_r, hidden_l
+
+
+def test_one_sided_labels_cover_what_one_side_view_cannot_see():
+    views, gt, hidden_r, hidden_l = _occluder_rig()
+    scales = {"left": 1.0, "right": 1.0}
+    both, keep_both = multiscopic_proxy(views, scales, ProxyConfig(max_disp=32, one_sided=False))
+    proxy, keep = multiscopic_proxy(views, scales, ProxyConfig(max_disp=32))
+    hidden = hidden_r | hidden_l
+    rows = slice(8, -8)  # away from SGBM's top/bottom block border
+    # the cross-check cannot keep a pixel one side view does not see ...
+    assert keep_both[rows][hidden[rows]].mean() < 0.2
+    # ... the one-sided labels do, with the visible side's (correct) value
+    assert keep[rows][hidden[rows]].mean() > 0.5
+    m = keep & hidden
+    assert np.abs(proxy[m] - gt[m]).mean() < 0.5
+    # everything the cross-check kept is kept again, with the same value
+    assert keep[keep_both].all()
+    np.testing.assert_array_equal(proxy[keep_both], both[keep_both])
+    assert proxy_stats(proxy, keep, gt)["bad1"] < 2.0
 
 
 def test_textureless_pixels_are_never_kept():
