@@ -4,6 +4,7 @@ port for the protocol, and one real pseudo-terminal for the real-port path."""
 from __future__ import annotations
 
 import errno
+import re
 import threading
 
 import pytest
@@ -165,9 +166,51 @@ def test_error_answer_names_meaning(sim):
 def test_garbage_replies_time_out_with_baud_hint(sim):
     with rail_for(sim) as rail:
         sim.garbage_replies = True
-        with pytest.raises(RailError, match="no answer to 'G21 G90'.*wrong baud rate"):
+        with pytest.raises(RailError, match=r"no reply to 'G21 G90' for 0.3 s: got b'\\x80\\x81ok\?"
+                                             r"\\x00ga…' \(not GRBL: wrong baud rate"):
             rail.command("G21 G90")
         assert rail.garbage_lines >= 1
+
+
+def test_a_peer_that_is_not_grbl_is_named_with_what_it_sent():
+    with GrblSim() as sim:
+        sim.not_grbl = b"\x8f\x13\xa2\x07\xee\x01\x9c\x55\x10"  # a few bytes, no end of line
+        rail = rail_for(sim)
+        with pytest.raises(RailError) as e:
+            rail.open()
+        msg = str(e.value)
+        assert "no GRBL banner" in msg and "silent" not in msg, msg
+        assert "got b'\\x8f\\x13\\xa2\\x07\\xee\\x01\\x9cU…' (not GRBL: " in msg, msg
+        assert "\n" not in msg and rail._ser is None
+
+
+def test_a_controller_that_freezes_while_idle_says_what_was_seen_and_that_position_is_lost(sim):
+    with GrblSim(homing_enabled=True) as sim, rail_for(sim, home_on_start=True) as rail:
+        rail.move_to(10.0)
+        assert rail.position_known
+        sim.frozen = True
+        with pytest.raises(RailError) as e:
+            rail.status()
+        msg = str(e.value)
+        assert re.search(r"no reply to '\?' for 0.3 s after \d+ ok's and \d+ status report", msg), msg
+        assert "the rail position is now unknown: home it (`rigd rail home`) before the next move" in msg
+        assert "silent" not in msg and "\n" not in msg
+        assert not rail.position_known
+
+
+def test_a_controller_that_freezes_mid_move_fails_the_move_in_one_line(capsys):
+    from rig.app.cli import main
+
+    with GrblSim() as sim:
+        sim.freeze_mid_move = True
+        assert main(["rail", "move", "200", "--port", sim.port]) == 2
+        err = capsys.readouterr().err
+        # the not-homed warning before the move, then the one error line
+        lines = err.splitlines()
+        assert "not referenced" in lines[0] and len(lines) == 2 and "Traceback" not in err, err
+        assert re.search(r"no reply to '\?' for \d+.\d s after [1-9]\d* ok's", lines[1]), err
+        assert "home it (`rigd rail home`) before the next move" in err, err
+        assert 0 < sim.x < 200.0  # stopped where it froze
 
 
 def test_silent_controller_is_a_clear_error():

@@ -61,6 +61,22 @@ GRBL_ALARMS: dict[int, tuple[str, str]] = {
 _POSITION_LOST_ALARMS = {1, 3, 6, 7, 8, 9}
 
 
+_GRBL_STARTS = (b"ok", b"error:", b"ALARM:", b"<", b"[", b"$", b"Grbl", b"\r")
+
+
+def _looks_like_grbl(data: bytes) -> bool:
+    """Whether ``data`` (an unrecognised line or an unfinished one) could be GRBL's own text cut
+    short: printable ASCII starting the way GRBL's lines do."""
+    text = data.lstrip(b"\r\n")
+    return bool(text) and text.startswith(_GRBL_STARTS) and all(32 <= b < 127 or b in b"\r\n" for b in text)
+
+
+def _preview(data: bytes, n: int = 8) -> str:
+    """``b'\\x8f\\x13…'``: the first ``n`` bytes as Python writes them, ``…`` if there is more."""
+    shown = repr(data[:n])
+    return shown[:-1] + "…" + shown[-1] if len(data) > n else shown
+
+
 def describe_error(code: int) -> str:
     meaning, fix = GRBL_ERRORS.get(code, ("unknown error", "see the GRBL 1.1 error table"))
     return f"error:{code} ({meaning}); {fix}"
@@ -166,7 +182,12 @@ class GrblRail(Rail):
         self._target: float | None = None
         self.settings: dict[int, float] = {}
         self.garbage_lines = 0
-        self._last_garbage = ""
+        self._junk = b""  # the last unrecognised line since the current command went out
+        self._raw_line = b""  # the line being routed, as received
+        self._partial = b""  # bytes after the last end of line (a peer that never sends one)
+        self._oks = 0  # answers heard since open: a silent controller from a frozen one
+        self._reports = 0
+        self._last_heard: float | None = None  # monotonic s of the last byte received
         self.banner = ""
 
     # ---- properties ------------------------------------------------------------------
@@ -199,10 +220,13 @@ class GrblRail(Rail):
                 return
             if not chunk:
                 continue
+            self._last_heard = time.monotonic()
             buf += chunk
             while b"\n" in buf:
                 raw, buf = buf.split(b"\n", 1)
+                self._raw_line = raw
                 self._route(raw.decode("ascii", "replace").strip("\r\x00 "))
+            self._partial = buf[-64:]
 
     def _die(self, why: str) -> None:
         self._dead = why
@@ -215,6 +239,7 @@ class GrblRail(Rail):
         if not line:
             return
         if line == "ok":
+            self._oks += 1
             self._replies.put(("ok", None))
         elif line.startswith("error:"):
             try:
@@ -242,6 +267,7 @@ class GrblRail(Rail):
             except ValueError:
                 self._garbage(line)
                 return
+            self._reports += 1
             if "wco" in st:
                 self._wco = st["wco"]
             self._last_status = st
@@ -267,7 +293,7 @@ class GrblRail(Rail):
 
     def _garbage(self, line: str) -> None:
         self.garbage_lines += 1
-        self._last_garbage = line[:40]
+        self._junk = self._raw_line[:64]
         log.debug("rail %s: ignoring unrecognised line %r", self.cfg.port, line[:80])
 
     # ---- low-level I/O ---------------------------------------------------------------
@@ -290,10 +316,28 @@ class GrblRail(Rail):
                 self._die(f"serial connection lost (write failed: {e})")
             self._check_alive()
 
-    def _garbage_hint(self) -> str:
-        if self._last_garbage:
-            return f" (received unrecognised data {self._last_garbage!r}: wrong baud rate or not GRBL?)"
-        return " (the controller is silent: powered? right port and baud rate?)"
+    def _expect_answer(self) -> None:
+        """A line or ``?`` goes out: forget the junk of earlier exchanges."""
+        self._junk = b""
+
+    def _no_reply(self, what: str) -> RailError:
+        """The error for ``what`` (e.g. "no reply to '?' for 2.0 s") saying what was seen: noise
+        (not GRBL), nothing ever (silent), or a controller that answered before and stopped
+        (frozen: the position is then unknown)."""
+        head = f"rail {self.cfg.port}: {what}"
+        junk = self._junk or self._partial
+        if junk and not _looks_like_grbl(junk):
+            return RailError(f"{head}: got {_preview(junk)} (not GRBL: wrong baud rate, or "
+                             "another device on this port?)")
+        if self._oks or self._reports or self.banner:
+            self._known = False
+            ago = "" if self._last_heard is None else \
+                f", the last {time.monotonic() - self._last_heard:.1f} s ago"
+            return RailError(
+                f"{head} after {self._oks} ok's and {self._reports} status report(s){ago}: the "
+                "controller froze (firmware hung, power or USB lost?); the rail position is now "
+                "unknown: home it (`rigd rail home`) before the next move")
+        return RailError(f"{head}: the controller is silent (powered? right port and baud rate?)")
 
     def command(self, line: str, timeout_s: float | None = None) -> None:
         """Send one line and wait for its ``ok``; RailError on ``error:N``/alarm/timeout/link loss."""
@@ -305,16 +349,13 @@ class GrblRail(Rail):
                     self._replies.get_nowait()
                 except queue.Empty:
                     break
-            self._last_garbage = ""
+            self._expect_answer()
             self._write(line.encode("ascii") + b"\n")
             deadline = time.monotonic() + timeout
             while True:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    raise RailError(
-                        f"rail {self.cfg.port}: no answer to {line!r} within {timeout:.1f} s"
-                        + self._garbage_hint()
-                    )
+                    raise self._no_reply(f"no reply to {line!r} for {timeout:.1f} s")
                 try:
                     kind, value = self._replies.get(timeout=remaining)
                 except queue.Empty:
@@ -333,12 +374,10 @@ class GrblRail(Rail):
         with self._status_lock:
             self._check_alive()
             self._status_event.clear()
-            self._last_garbage = ""
+            self._expect_answer()
             self._write(STATUS)
             if not self._status_event.wait(timeout):
-                raise RailError(
-                    f"rail {self.cfg.port}: no status report within {timeout:.1f} s" + self._garbage_hint()
-                )
+                raise self._no_reply(f"no reply to '?' for {timeout:.1f} s")
             self._check_alive()
             if self._last_status is None:  # woken by an alarm before any report
                 return {"state": "Alarm"}
@@ -371,6 +410,10 @@ class GrblRail(Rail):
         self._ser = ser
         self._dead = None
         self._locked = False
+        self._oks = self._reports = 0
+        self._junk = self._partial = b""
+        self._last_heard = None
+        self.banner = ""
         self._running = True
         # An Arduino resets when the port opens (DTR) and prints the banner; that reset is ours.
         self._expect_reset = True
@@ -385,10 +428,8 @@ class GrblRail(Rail):
                 got = self._soft_reset(self._banner_timeout)
             if not got:
                 self._check_alive()
-                raise RailError(
-                    f"rail {port}: no GRBL banner after open and a soft reset"
-                    + self._garbage_hint()
-                )
+                raise self._no_reply(f"no GRBL banner for {2 * self._banner_timeout:.1f} s "
+                                     "after open and a soft reset")
             self._known = False  # a fresh controller does not know where the carriage is
             st = self.query_status()
             try:

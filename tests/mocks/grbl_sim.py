@@ -18,6 +18,10 @@ would. Faults on demand (attributes):
 - ``stall_at_mm``: the carriage stops there but the state stays ``Run`` (a jam);
 - ``alarm_mid_move``: raise ALARM:N half-way through the next move;
 - ``disconnect_mid_move``: close the pty half-way through the next move (cable pulled);
+- ``frozen``: the firmware hangs: no answers, no motion (the port stays open);
+  ``freeze_mid_move``: become frozen half-way through the next move;
+- ``not_grbl``: bytes (no end of line) sent in answer to whatever arrives, and nothing else:
+  a peer that is not GRBL (another device on the port, a wrong baud rate);
 - ``inject(data)``: write raw bytes to the client.
 
 On the pty, while nobody has the slave side open, reading the master fails with EIO; the thread
@@ -87,6 +91,9 @@ class GrblSim:
         self.stall_at_mm: float | None = None
         self.alarm_mid_move: int | None = None
         self.disconnect_mid_move = False
+        self.frozen = False
+        self.freeze_mid_move = False
+        self.not_grbl: bytes | None = None
         self.client_open = False
         self.opens = 0
         self.resets = 0
@@ -143,15 +150,8 @@ class GrblSim:
                 self._out_cv.notify_all()
 
     def _send(self, data: bytes) -> None:
-        if self._closed or self.silent:
-            return
-        if self.pty:
-            with contextlib.suppress(OSError):
-                os.write(self.master, data)
-            return
-        with self._out_cv:
-            self._out += data
-            self._out_cv.notify_all()
+        if not (self.silent or self.frozen):
+            self._send_raw(data)
 
     # ---- the in-process client side (tests.mocks.protocol_grblsim) --------------------
     def attach(self) -> None:
@@ -173,8 +173,26 @@ class GrblSim:
         if self._closed:
             raise serial.SerialException("write failed: device disconnected")
         self._tick()
+        self._receive(data)
+
+    def _receive(self, data: bytes) -> None:
+        if self.not_grbl is not None:
+            self._send_raw(self.not_grbl)
+            return
         for b in data:
             self._byte(bytes([b]))
+
+    def _send_raw(self, data: bytes) -> None:
+        """Bytes for the client whatever the protocol state (the not-GRBL peer)."""
+        if self._closed:
+            return
+        if self.pty:
+            with contextlib.suppress(OSError):
+                os.write(self.master, data)
+            return
+        with self._out_cv:
+            self._out += data
+            self._out_cv.notify_all()
 
     def take(self, size: int, timeout: float | None) -> bytes:
         """Up to ``size`` bytes, waiting at most ``timeout`` s; the carriage moves meanwhile."""
@@ -220,8 +238,7 @@ class GrblSim:
                     self._tick()
                     continue
                 self._on_open_if_new()
-                for b in data:
-                    self._byte(bytes([b]))
+                self._receive(data)
             else:
                 self._on_open_if_new()
             self._tick()
@@ -247,8 +264,7 @@ class GrblSim:
             r, _, _ = select.select([self.master], [], [], 0)
             if r:
                 data = os.read(self.master, 1024)
-                for b in data:
-                    self._byte(bytes([b]))
+                self._receive(data)
         except OSError:
             self.client_open = False
             return False
@@ -267,6 +283,8 @@ class GrblSim:
         now = time.monotonic()
         dt, self._last_tick = now - self._last_tick, now
         with self._lock:
+            if self.frozen:
+                return
             if self._homing_until is not None and now >= self._homing_until:
                 self._homing_until = None
                 self.x = self.target = 0.0
@@ -278,6 +296,10 @@ class GrblSim:
                 return
             total = abs(self.target - self._move_start) or 1.0
             done = abs(self.x - self._move_start) / total
+            if done >= 0.5 and self.freeze_mid_move:
+                self.freeze_mid_move = False
+                self.frozen = True
+                return
             if done >= 0.5 and self.disconnect_mid_move:
                 self.disconnect_mid_move = False
                 self._close_master()
@@ -311,6 +333,8 @@ class GrblSim:
 
     # ---- input -----------------------------------------------------------------------
     def _byte(self, b: bytes) -> None:
+        if self.frozen:
+            return
         if b in (b"?", b"!", b"~", b"\x18", b"\x85", b"\x84"):
             self.realtime.append(b)
             if self.silent:
