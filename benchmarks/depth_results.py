@@ -28,6 +28,7 @@ from benchmarks.common import shared_data_dir
 from capture.multiview import Multiview
 from online.adapt import AdaptConfig, ProxiedScene, adapt
 from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+from online.fusion import fuse_sides
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
 from online.regions import REGIONS, metrics_by_region, region_masks
@@ -86,6 +87,16 @@ def net_predict(trainer: Trainer, mv: Multiview) -> np.ndarray:
     return d / float(mv.scale("right"))
 
 
+def net_predict_sides(trainer: Trainer, mv: Multiview) -> np.ndarray:
+    """Both side pairs matched, each pixel from the pair with the smaller σ (what ``rigd
+    infer`` writes with a left image), in reference px."""
+    views = [v for v in ("left", "center", "right") if v in mv.images]
+    t = {v: torch.from_numpy(mv.images[v]).permute(2, 0, 1).float().div(255)[None] for v in views}
+    out = trainer.predict(t)
+    d, _ = fuse_sides(out, {v: float(mv.scale(v)) for v in out})
+    return d[0, 0].numpy()
+
+
 def sgbm_predict(mv: Multiview) -> np.ndarray:
     return sgbm_disparity(mv.images["center"], mv.images["right"], MAX_DISP) / float(mv.scale("right"))
 
@@ -138,6 +149,7 @@ def evaluate(name: str, scenes: list[Multiview], weights: Path, adapt_cfg: Adapt
     res["sgbm"] = score_set(sgbm_predict, scenes)
     base = trainer_from(weights, w_proxy, lr)
     res["default"] = score_set(lambda mv: net_predict(base, mv), scenes)
+    res["default_sides"] = score_set(lambda mv: net_predict_sides(base, mv), scenes)
     if adapt_cfg is not None:
         ps = proxied(scenes)
         res["proxy"] = proxy_quality(scenes, ps)
@@ -146,6 +158,9 @@ def evaluate(name: str, scenes: list[Multiview], weights: Path, adapt_cfg: Adapt
             tr = trainer_from(weights, wp, lr)
             rep = adapt(tr, ps, adapt_cfg)
             res[label] = score_set(lambda mv, tr=tr: net_predict(tr, mv), scenes)
+            if label == "adapted":
+                res["adapted_sides"] = score_set(lambda mv, tr=tr: net_predict_sides(tr, mv),
+                                                 scenes)
             res[label]["adaptation"] = {"steps": rep.steps, "heldback_before": rep.heldback_before,
                                         "heldback_after": rep.heldback_after,
                                         "rolled_back": rep.rolled_back, "w_proxy": wp}
@@ -169,7 +184,9 @@ def table_summary(results: list[dict]) -> str:
              "near edges EPE | occluded EPE |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     labels = {"sgbm": "StereoSGBM", "default": "rigd default weights",
+              "default_sides": "rigd default weights, both pairs by σ",
               "adapted": "rigd after adaptation (+ proxy)",
+              "adapted_sides": "rigd after adaptation, both pairs by σ",
               "adapted_paper_loss": "rigd after adaptation (paper loss only)"}
     for r in results:
         for k, label in labels.items():
@@ -185,7 +202,7 @@ def table_summary(results: list[dict]) -> str:
 
 def table_scenes(r: dict) -> str:
     """Per scene of one set: EPE / Bad-2 of each method."""
-    methods = [k for k in ("sgbm", "default", "adapted") if k in r]
+    methods = [k for k in ("sgbm", "default", "adapted", "adapted_sides") if k in r]
     head = " | ".join(f"{k} EPE | {k} Bad-2" for k in methods)
     lines = [f"| scene | {head} |", "| --- |" + " --- |" * (2 * len(methods))]
     for i, row in enumerate(r["sgbm"]["scenes"]):

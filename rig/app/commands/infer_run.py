@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from online.checkpoint import load_network, resolve_checkpoint
+from online.fusion import fuse_sides
 from online.network import LOG_SIGMA_LIMIT, match_many
 from online.trainer import resolve_device
 from rig.app.commands.args import apply_threads
@@ -90,12 +91,7 @@ def run(args) -> int:
          for v, im in images.items()}
     with torch.no_grad():
         out = match_many(net, t["center"], {v: x for v, x in t.items() if v != "center"})
-    disp, log_sigma = out["right"]
-    if "left" in out:
-        dl, sl = out["left"]
-        use_left = sl < log_sigma
-        disp = torch.where(use_left, dl, disp)
-        log_sigma = torch.where(use_left, sl, log_sigma)
+    disp, log_sigma = fuse_sides({v: out[v] for v in ("right", "left") if v in out})
     d = disp[0, 0].float().cpu().numpy()
     s = log_sigma[0, 0].float().cpu().numpy()
     write_outputs(Path(args.out), d, s, net.preset.max_disp)
