@@ -51,6 +51,11 @@ class RefineStage(nn.Module):
     def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float):
         super().__init__()
         self.limit = log_sigma_limit
+        # channels_last (NHWC) activations: oneDNN's convolutions on CPU take NCHW input by
+        # reordering it on every call; at full resolution those copies were a fifth of the
+        # stage's time. Measured on a 256×512 three-view training step (bf16, one thread):
+        # CPU time 1.77 → 1.47 s, forward 0.25 → 0.17 s. Same numbers up to float rounding.
+        self.channels_last = True
         self.stem = nn.Conv2d(self.IN_CHANNELS, ch, 3, padding=1)
         self.blocks = nn.Sequential(*[_DilatedBlock(ch, d) for d in dilations])
         self.head = nn.Conv2d(ch, 2, 3, padding=1)
@@ -64,7 +69,9 @@ class RefineStage(nn.Module):
         warped = sample_shifted(right, -disp)
         x = torch.cat([disp / DISP_NORM, log_sigma / self.limit, center * 2.0 - 1.0,
                        warped * 2.0 - 1.0, (center - warped).abs()], 1)
-        res = self.head(self.blocks(F.leaky_relu(self.stem(x), 0.2)))
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        res = self.head(self.blocks(F.leaky_relu(self.stem(x), 0.2))).contiguous()
         return F.relu(disp + res[:, :1]), log_sigma + res[:, 1:]
 
 
