@@ -42,7 +42,7 @@ from pathlib import Path
 import yaml
 
 from benchmarks.common import report
-from benchmarks.faultkit import Child, Sample, folder_mb, proc_usage, span
+from benchmarks.faultkit import Child, Sample, folder_mb, git_state, proc_usage, span
 
 READY = r"ready: fine-tuning on"
 START = r"(?:resumed from \S+ at step (\d+)|started from (.+))"
@@ -247,6 +247,8 @@ def run_soak(cfg: FaultRunConfig, work: Path) -> dict:
     mb_per_h = disk_end / hours
     return {"seconds": seconds, "exit_code": rc, "wall_s": round(stopped_s, 1),
             "samples": len(samples), "rss_mb": span([s.rss_mb for s in samples]),
+            # after the warm-up (the ring buffer filling, the start-of-run evaluation)
+            "rss_mb_2nd_half": span([s.rss_mb for s in samples[len(samples) // 2:]]),
             "threads": span([float(s.threads) for s in samples]),
             "disk_mb": {**span([s.disk_mb for s in samples]), "end": disk_end},
             "mb_per_hour": mb_per_h, "gb_per_week": mb_per_h * 24 * 7 / 1024,
@@ -278,12 +280,14 @@ def table_rows(res: dict) -> list[list[object]]:
                      codes == [0] and st["max_s"] < 20 and st["processes_left"] == 0])
     so = res.get("soak")
     if so:
-        r, t, d = so["rss_mb"], so["threads"], so["disk_mb"]
+        r, t, d, h = so["rss_mb"], so["threads"], so["disk_mb"], so["rss_mb_2nd_half"]
         rows.append([f"soak --rerun save ({so['rig']} sim)", f"{so['seconds'] / 60:.1f} min",
-                     f"RSS {r['start']:.0f}→{r['end']:.0f} MB (max {r['max']:.0f}), threads "
+                     f"RSS {r['start']:.0f}→{r['end']:.0f} MB (max {r['max']:.0f}; 2nd half "
+                     f"{h['start']:.0f}→{h['end']:.0f}), threads "
                      f"{t['start']:.0f}→{t['end']:.0f} (max {t['max']:.0f}), disk {d['end']:.1f} MB "
                      f"({so['mb_per_hour']:.0f} MB/h, {so['gb_per_week']:.0f} GB/week)",
-                     "exit 0, flat RSS", so["exit_code"] == 0])
+                     "exit 0, flat RSS after warm-up",
+                     so["exit_code"] == 0 and h["max"] < 1.2 * h["start"]])
     return rows
 
 
@@ -323,6 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=",".join(PHASES), help=f"comma list of {PHASES}")
     ap.add_argument("--work", help="work folder (default: a new temporary one, removed after)")
     ap.add_argument("--seed", type=int, help="seed of the random kill moments (0)")
+    ap.add_argument("--name", help="results/NAME.json (fault_run, or fault_run_quick with --quick)")
     args = ap.parse_args(argv)
     base = QUICK if args.quick else FaultRunConfig()
     over = {k: v for k, v in vars(args).items() if k in asdict(base) and v is not None}
@@ -333,14 +338,16 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--only: expected names from {PHASES}, got {bad}")
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="rigd-faults-"))
     work.mkdir(parents=True, exist_ok=True)
+    code = git_state()
     try:
         res = run_all(cfg, work, phases)
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)
     rows = table_rows(res)
-    report("fault_run_quick" if args.quick else "fault_run", ["phase", "runs", "measured",
-           "expected", "ok"], rows, {"config": asdict(cfg), "results": res})
+    name = args.name or ("fault_run_quick" if args.quick else "fault_run")
+    report(name, ["phase", "runs", "measured",
+           "expected", "ok"], rows, {"config": asdict(cfg), "code": code, "results": res})
     return 0 if all(r[-1] for r in rows) else 1
 
 

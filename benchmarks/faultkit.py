@@ -150,6 +150,21 @@ def folder_mb(path: Path) -> float:
     return total / 2**20
 
 
+def git_state() -> dict[str, object]:
+    """The commit the run measured and the source files that differed from it (uncommitted
+    edits in the working tree run too), so a figure can be traced to its code."""
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True,
+                                  timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    modified = [line[3:] for line in git("status", "--porcelain").splitlines()
+                if line[:2].strip() and line[3:].endswith(".py")]
+    return {"commit": git("rev-parse", "HEAD"), "modified": modified}
+
+
 def span(values: list[float]) -> dict[str, float]:
     """start / end / max / min of a series."""
     return {"start": values[0], "end": values[-1], "max": max(values), "min": min(values)}

@@ -26,7 +26,9 @@ Sections (``--only`` picks some; the default is all):
   error on each new scene (before training on it) against the frozen default weights on the
   same scenes;
 - ``curve``: the default weights' training curve, from docs/results/train_small.json (made from
-  the ``rigd train`` log with ``--train-log``).
+  the ``rigd train`` log with ``--train-log``);
+- ``faults``: the fault run's table from benchmarks/results/fault_run.json (written by
+  ``python -m benchmarks.fault_run``; this does not rerun it).
 
 Outputs: ``OUT/results/*.json``, ``OUT/figures/*.png`` and the tables between the
 ``<!-- table:NAME -->`` … ``<!-- /table:NAME -->`` markers of ``OUT/RESULTS.md`` (the prose around
@@ -65,7 +67,8 @@ from rig.errors import DataError
 ROOT = Path(__file__).resolve().parent.parent
 TEST_SEED = 9001  # the held-out sim test set; training scenes use other seeds (sim-train.yaml: 1)
 LIVE_SEED = 9301
-SECTIONS = ("depth", "training", "ablation", "sim", "middlebury", "live", "curve", "bench")
+SECTIONS = ("depth", "training", "ablation", "sim", "middlebury", "live", "curve", "bench",
+            "faults")
 ABLATION = [
     ("2 images", "2-images"),
     ("3 images, no cross", "3-no-cross"),
@@ -644,6 +647,21 @@ def section_bench(ctx) -> dict:
                      f"| {rect['stage_over_bare']:.2f} |")
     ctx.table("bench", lines)
     return {}
+
+
+def section_faults(ctx) -> dict:
+    """The fault run's rows (benchmarks/results/fault_run.json, written by
+    ``python -m benchmarks.fault_run``; this does not rerun it)."""
+    p = ROOT / "benchmarks" / "results" / "fault_run.json"
+    if not p.is_file():
+        return {}
+    doc = json.loads(p.read_text())
+    lines = ["| phase | runs | measured | expected | held |", "|---|---:|---|---|---|"]
+    for r in doc["rows"]:
+        lines.append(f"| {r['phase']} | {r['runs']} | {r['measured']} | {r['expected']} | "
+                     f"{'yes' if r['ok'] else '**no**'} |")
+    ctx.table("faults", lines)
+    return {"rows": len(doc["rows"])}
 
 
 # ---------------------------------------------------------------------------- plumbing

@@ -67,3 +67,39 @@ def test_save_rotates_past_a_tiny_size_and_keeps_the_newest(tmp_path):
         p = subprocess.run([rerun_bin, "rrd", "verify", str(f)], capture_output=True, text=True,
                            timeout=120)
         assert p.returncode == 0, (f, p.stdout, p.stderr)
+
+
+def test_finetune_rerun_save_rotates_with_the_rig_files_settings(tmp_path):
+    """CLI level: `rigd finetune --rerun save FILE` keeps the rig file's rotation keys, moves to
+    NAME-0002.rrd … as each file fills, keeps the newest `keep`, and exits 0 on SIGTERM."""
+    import signal
+
+    import yaml
+
+    from benchmarks.faultkit import Child
+    from tests.daemon_util import tiny_rig
+
+    rig_path = tiny_rig(tmp_path)
+    rig = yaml.safe_load(rig_path.read_text())
+    rig["rerun"] = {"sink": "none", "rotate_mb": 0.03, "keep": 2, "rate_hz": 0,
+                    "flush_tick_s": 0.05, "flush_bytes": 16 << 10, "side_every_s": 0}
+    rig_path.write_text(yaml.safe_dump(rig))
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    with Child(["finetune", "--live", "--rig", rig_path, "--rerun", "save", rec / "run.rrd",
+                "--log-level", "info"]) as c:
+        c.wait_line(r"recording to \S+run-0001\.rrd \(rotating: a new file every 0.03 MB, "
+                    r"keeping the newest 2\)", 120)
+        c.wait_line(r"recording to \S+run-0004\.rrd \(file 4 of this run\)", 120)
+        c.proc.send_signal(signal.SIGTERM)
+        assert c.finish(120) == 0, c.lines[-5:]
+    files = sorted(f.name for f in rec.iterdir())
+    assert len(files) == 2 and all(re.fullmatch(r"run-\d{4}\.rrd", f) for f in files), files
+    assert files[0] >= "run-0003.rrd", files  # the oldest were pruned
+    rerun_bin = shutil.which("rerun")
+    if rerun_bin is None:
+        pytest.skip("no rerun binary to verify the files with")
+    for f in files:
+        p = subprocess.run([rerun_bin, "rrd", "verify", str(rec / f)], capture_output=True,
+                           text=True, timeout=120)
+        assert p.returncode == 0, (f, p.stdout, p.stderr)
