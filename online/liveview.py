@@ -11,11 +11,18 @@ several seconds ago. :class:`LiveView` runs beside the training thread instead:
   its weights every ``show_every`` steps (:meth:`online.finetune.FinetuneLoop.published_weights`,
   copied under the loop's lock by the training thread itself), and the live view loads the newest
   published copy between two frames: inference never holds, or waits for, the training lock;
-- it scores the prediction against the set's ground truth where there is one (the sim rig) and
-  reports the metrics back (``on_metrics``: the loop's live history, used by the summary);
+- it matches the center view with the **reference** side view only (the one pair whose disparity
+  it shows and scores; the other pairs cost inference time and showed nowhere), at 1/``scale`` of
+  the working size (:class:`LiveViewConfig`);
 - it submits a :class:`online.stream.StreamFrame` carrying the set's grab time (``grab_ns``),
-  so the stream's grab → log latency is exact. The frame's ``step`` is the training step of the
-  weights that made it.
+  so the stream's grab → log latency is exact, and the disparity and σ at the size they were
+  inferred at (values in px of the working size: the stream draws them as they are, and
+  upsampling them first only cost time and bytes). The frame's ``step`` is the training step of
+  the weights that made it;
+- only then, off the grab → display path, it scores the prediction (upsampled to the working
+  size) against the set's ground truth where there is one (the sim rig), reports the metrics
+  back (``on_metrics``: the loop's live history, used by the summary) and submits them as a
+  scalar frame (``eval/epe``, ``eval/bad2``) at the same step and capture time.
 
 Torch's intra-op thread count is process-wide in this build (``torch.set_num_threads`` in one
 thread changes it for all), so the live view does not set it: ``finetune.loop.torch_threads``
@@ -40,6 +47,7 @@ from capture.ringbuffer import Batch
 from online.finetune import predict_reference, score
 from rig.configfile import setting
 from rig.errors import DataError
+from rig.views import reference_view
 
 log = logging.getLogger("rigd.online.liveview")
 
@@ -47,10 +55,14 @@ log = logging.getLogger("rigd.online.liveview")
 @dataclass
 class LiveViewConfig:
     """The rig file's ``finetune.live:``. ``scale``: infer at 1/scale of the working size (1, 2
-    or 4; the disparity is upsampled back, so the viewer still shows the working size) — a
-    faster, coarser live view on a busy CPU; training and its metrics are unaffected."""
+    or 4; the viewer shows the disparity at that size beside the full-size colour views, and
+    the metrics score it upsampled to the working size) — a faster, coarser live view on a busy
+    CPU; training is unaffected."""
 
-    scale: int = setting(1, (lambda v: v in (1, 2, 4), "1, 2 or 4"))
+    # 2 by default: inference cost goes with the pixel count, so half size is about 4× cheaper —
+    # what keeps grab → display under a second on a CPU that also trains (at 640×480, full
+    # size took 1.4 s alone); a rig file sets 1 for full detail or 4 on a very busy CPU
+    scale: int = setting(2, (lambda v: v in (1, 2, 4), "1, 2 or 4"))
 
 
 def batch_of(mv: Multiview) -> Batch:
@@ -74,6 +86,15 @@ def batch_of(mv: Multiview) -> Batch:
 def grab_ns(mv: Multiview) -> int:
     """The set's grab time: its latest view's ``time.monotonic_ns()`` (as the ring buffer's)."""
     return int(max(mv.timestamps_ns.values())) if mv.timestamps_ns else 0
+
+
+def reference_pair(batch: Batch) -> Batch:
+    """The batch with only the center and the reference side view (what the live view shows)."""
+    keep = ("center", reference_view(batch.images))
+    return Batch(images={v: batch.images[v] for v in keep},
+                 scales={v: batch.scales[v] for v in keep}, gt_disparity=batch.gt_disparity,
+                 occlusion=batch.occlusion, seqs=batch.seqs, origins=batch.origins,
+                 grab_ns=batch.grab_ns)
 
 
 def downscale(batch: Batch, scale: int) -> Batch:
@@ -184,43 +205,44 @@ class LiveView:
             log.exception("live view: the thread failed")
 
     def show(self, mv: Multiview) -> None:
-        """Infer on ``mv``, score it, and submit its frame."""
+        """Infer on ``mv``, submit its frame, then score it and submit the metrics."""
         import torch
+
+        from online.stream import StreamFrame
 
         self.last_seq = mv.seq
         batch = batch_of(mv)
+        s = self.cfg.scale
         t0 = time.monotonic()
         with torch.inference_mode():
-            pred, log_sigma = predict_reference(self.model, downscale(batch, self.cfg.scale),
+            pred, log_sigma = predict_reference(self.model, downscale(reference_pair(batch), s),
                                                 self.device)
         self.infer_times.append(time.monotonic() - t0)
-        disp, sig = pred[0], log_sigma[0]
-        s = self.cfg.scale
-        if s != 1:
-            h, w = mv.size
-            disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_LINEAR) * s
-            sig = cv2.resize(sig, (w, h), interpolation=cv2.INTER_LINEAR)
-        metrics = score(disp[None], batch)
-        if metrics and self.on_metrics is not None:
-            self.on_metrics(self.step, metrics)
+        disp, sig = pred[0] * s, log_sigma[0]  # disparity in px of the working size
         self.last_grab_ns = grab_ns(mv)
         self.shown += 1
-        if self.on_frame is None:
+        capture_time = mv.wall_time or time.time()
+        if self.on_frame is not None:
+            self.on_frame(StreamFrame(
+                step=self.step, capture_time_s=capture_time, images=dict(mv.images),
+                disparity=disp, log_sigma=sig, focal_px=float(mv.focal_px or 0.0),
+                baseline_m=float(mv.baseline_ref_m), grab_ns=self.last_grab_ns or None,
+                paced=True,
+            ))
+        if batch.gt_disparity is None:
             return
-        from online.stream import StreamFrame
-
-        scalars = {"eval/epe": metrics["epe"], "eval/bad2": metrics["bad2"]} if metrics else {}
-        self.on_frame(StreamFrame(
-            step=self.step,
-            capture_time_s=mv.wall_time or time.time(),
-            images=dict(mv.images),
-            disparity=disp,
-            log_sigma=sig,
-            focal_px=float(mv.focal_px or 0.0),
-            baseline_m=float(mv.baseline_ref_m),
-            scalars=scalars,
-            grab_ns=self.last_grab_ns or None,
-        ))
+        h, w = mv.size
+        full = disp if disp.shape == (h, w) else cv2.resize(disp, (w, h),
+                                                            interpolation=cv2.INTER_LINEAR)
+        metrics = score(full[None], batch)
+        if not metrics:
+            return
+        if self.on_metrics is not None:
+            self.on_metrics(self.step, metrics)
+        if self.on_frame is not None:
+            self.on_frame(StreamFrame(step=self.step, capture_time_s=capture_time,
+                                      scalars={"eval/epe": metrics["epe"],
+                                               "eval/bad2": metrics["bad2"]}))
 
     def stats(self) -> dict[str, float]:
         t = list(self.infer_times)

@@ -8,12 +8,16 @@ when it is full, so a slow viewer costs frames, never steps. The streaming threa
 work (colour maps, JPEG encoding, back-projection, the Rerun calls).
 
 Size and rate, after Rerun's own guidance: view frames are logged at most ``rate_hz`` times a
-second; colour images (the views, the colourized disparity and σ) as JPEG (``rr.EncodedImage``,
-``jpeg_quality``); the side views, the depth image (uint16 mm) and the point cloud only every
+second — except a *paced* frame (``StreamFrame.paced``: the live view, which already holds to
+that rate from its own hand-over), logged as soon as the thread takes it; colour images (the
+views, the colourized disparity and σ) as JPEG (``rr.EncodedImage``, ``jpeg_quality``), the
+disparity and σ at the size they come in (the live view's inference size); the side views, the
+depth image (uint16 mm, at most ``depth_width`` px wide) and the point cloud only every
 ``side_every_s`` / ``depth_every_s`` seconds; static data (coordinates, the pinhole, the
 blueprint) once per sink. The chunk batcher (``rr.ChunkBatcherConfig``) collects rows for
-``flush_tick_s`` (longer for a file than for a live viewer) or ``flush_bytes``, so a recording
-holds few, large chunks. :meth:`RerunStream.close` flushes and disconnects (which writes the
+``flush_tick_s`` or ``flush_bytes`` per entity: a minute for a file, so a recording holds few
+chunks of about the size ``rerun rrd optimize`` aims at, 0.1 s for a live viewer; and to a live
+viewer each view frame is flushed as soon as it is logged (``flush_views``), not at the tick. :meth:`RerunStream.close` flushes and disconnects (which writes the
 .rrd footer); :meth:`RerunStream.abort` does the same, bounded, for an exit-now path (a second
 signal).
 
@@ -35,10 +39,12 @@ Sinks (``StreamConfig.sink``):
 Entity tree (all under one recording; timelines ``step`` and ``capture_time``):
 
 - ``rig/<view>``: rectified input images (EncodedImage, JPEG);
-- ``disparity``: colourized center disparity (EncodedImage, turbo map over [0, max_disp] px);
+- ``disparity``: colourized center disparity (EncodedImage, turbo map over [0, max_disp] px, at
+  the size the frame carries it);
 - ``uncertainty``: colourized σ = exp(log σ) of the photometric residual (EncodedImage, magma);
 - ``world/camera``: Pinhole of the center camera (static, RDF), ``world/camera/depth``: depth
-  f·b/d (DepthImage, uint16 mm), ``world/points``: coloured point cloud (Points3D, camera frame);
+  f·b/d (DepthImage, uint16 mm, at most ``depth_width`` px wide; the pinhole at the same size),
+  ``world/points``: coloured point cloud (Points3D, camera frame);
 - ``loss/<term>``, ``train/steps_per_s``, ``capture/fps``, ``capture/skew_ms``,
   ``drops/<counter>``, ``buffer/fill``, ``eval/epe``, ``eval/bad2``: scalars (Scalars).
 """
@@ -88,15 +94,28 @@ class StreamConfig:
     web_port: int = setting(9090, POSITIVE)
     queue_size: int = setting(8, POSITIVE)
     probe_interval_s: float = setting(1.0, POSITIVE)
-    points_stride: int = setting(4, POSITIVE)  # point cloud keeps every n-th pixel per axis
+    # the point cloud keeps every n-th pixel per axis of the depth image (depth_width)
+    points_stride: int = setting(4, POSITIVE)
     # size and rate (see the module docstring); 0 = every frame
     rate_hz: float = setting(2.0, (lambda v: v >= 0, "a rate ≥ 0 (0 = every view frame)"))
-    jpeg_quality: int = setting(75, (lambda v: 1 <= v <= 100, "a JPEG quality from 1 to 100"))
+    # 60, not 75: the center view at rate_hz is most of a recording (a 640×480 sim view is
+    # 76 KB at 75, 58 KB at 60, hardly different on screen): it keeps a live run ≤ 10 MB/min
+    jpeg_quality: int = setting(60, (lambda v: 1 <= v <= 100, "a JPEG quality from 1 to 100"))
+    # depth image and point cloud at most this wide (px; a wider disparity is downscaled, the
+    # pinhole with it): a uint16 depth image is logged raw, 600 KB at 640×480, 150 KB at 320
+    depth_width: int = setting(320, POSITIVE)
     side_every_s: float = setting(10.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = every view frame)"))
     depth_every_s: float = setting(10.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = every view frame)"))
-    # chunk batcher tick; 0 = 2 s for a file, 0.1 s for a live viewer
+    # chunk batcher tick; 0 = by sink: 60 s for a file (a 2 s tick gave ~15× the chunks
+    # `rerun rrd stats` expects, "may be unoptimized"; at most that much is lost on a hard kill),
+    # 0.1 s for a live viewer
     flush_tick_s: float = setting(0.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = by sink)"))
-    flush_bytes: int = setting(8 << 20, POSITIVE)
+    # an entity's rows are flushed at this size too: 2 MiB, the chunk size `rerun rrd stats` and
+    # `rerun rrd optimize` aim at (object-store profile), so images never wait a whole tick
+    flush_bytes: int = setting(2 << 20, POSITIVE)
+    # live viewer sinks: flush each view frame as soon as it is logged (it reaches the viewer
+    # now, not at the next tick); a file is not watched live, and is batched instead
+    flush_views: bool = True
     # colour-map range of the disparity image (px)
     max_disp: float = setting(64.0, derived="the network preset's max disparity")
     app_id: str = "rigd"
@@ -124,6 +143,11 @@ class StreamFrame:
     focal_px, baseline_m: rectified focal length and reference baseline (for depth).
     scalars: entity path → value (``loss/total``, ``eval/epe`` …).
     grab_ns: ``time.monotonic_ns()`` at grab of the scene (end-to-end latency).
+    paced: the producer already submits at most ``rate_hz`` view frames a second (the live
+        view): the frame is logged at once, never held back for the stream's rate limit.
+
+    The disparity and log σ may be smaller than the images by an integer factor (the live
+    view's inference size); the disparity's values are px of the images' size either way.
     """
 
     step: int
@@ -135,6 +159,7 @@ class StreamFrame:
     baseline_m: float = 0.0
     scalars: dict[str, float] = field(default_factory=dict)
     grab_ns: int | None = None
+    paced: bool = False
 
 
 # -- pure helpers ------------------------------------------------------------------------------
@@ -173,6 +198,21 @@ def point_cloud(
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
     pts = np.stack([(u - cx) * z / focal_px, (v - cy) * z / focal_px, z], axis=1)
     return pts.astype(np.float32), image[v.astype(int), u.astype(int)]
+
+
+def depth_size(disparity: np.ndarray, colour: np.ndarray | None,
+               max_width: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The disparity (values unchanged: px of the full size) and the colour image at the size the
+    depth image is logged at: the disparity's own size, or at most ``max_width`` px wide
+    (nearest-neighbour for the disparity, so no depth between two surfaces is invented; area
+    filter for the colour)."""
+    h, w = disparity.shape
+    if w > max_width:
+        h, w = max(1, round(h * max_width / w)), max_width
+        disparity = cv2.resize(disparity, (w, h), interpolation=cv2.INTER_NEAREST)
+    if colour is not None and colour.shape[:2] != (h, w):
+        colour = cv2.resize(colour, (w, h), interpolation=cv2.INTER_AREA)
+    return disparity, colour
 
 
 def url_endpoint(url: str) -> tuple[str, int]:
@@ -225,6 +265,7 @@ class RerunStream:
         self._queue = Mailbox(cfg.queue_size)
         self._view = Mailbox(1)  # the newest view frame only
         self._next_view = 0.0  # monotonic time the next view frame may be logged
+        self._view_paced = False  # the frame in the view slot is paced (logged when taken)
         self._last_side = self._last_depth = -1e18
         self.bytes_jpeg = 0  # JPEG bytes logged (colour images)
         self._aborted = False
@@ -287,7 +328,7 @@ class RerunStream:
 
         import rerun as rr
 
-        tick = self.cfg.flush_tick_s or (2.0 if self.cfg.sink == "save" else 0.1)
+        tick = self.cfg.flush_tick_s or (60.0 if self.cfg.sink == "save" else 0.1)
         return rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=tick),
                                      flush_num_bytes=int(self.cfg.flush_bytes))
 
@@ -308,6 +349,7 @@ class RerunStream:
         if frame.images or frame.disparity is not None:
             with self._submit_lock:
                 old = self._view.get(0.0) if len(self._view) else None
+                self._view_paced = frame.paced
                 self._view.put(frame)
             if old is not None:  # superseded: its images go, its values (eval/epe …) stay
                 self.superseded += 1
@@ -441,9 +483,10 @@ class RerunStream:
             log.exception("rerun: the streaming thread failed")
 
     def _next_frame(self) -> StreamFrame | None:
-        """The newest view frame when one is due (rate_hz), else the oldest queued scalars."""
+        """The newest view frame when one is due (rate_hz; a paced one always is), else the
+        oldest queued scalars."""
         now = time.monotonic()
-        if len(self._view) and now >= self._next_view:
+        if len(self._view) and (now >= self._next_view or self._view_paced):
             frame = self._view.get(0.0)
             if frame is not None:
                 rate = self.cfg.rate_hz
@@ -497,47 +540,59 @@ class RerunStream:
         rec.set_time("step", sequence=int(f.step))
         if f.capture_time_s is not None:
             rec.set_time("capture_time", timestamp=float(f.capture_time_s))
-        sides = now - self._last_side >= self.cfg.side_every_s
-        if sides and len(f.images) > 1:
-            self._last_side = now
-        for view, img in f.images.items():
-            if view == "center" or sides:
-                rec.log(f"rig/{view}", self._jpeg(img))
+        if "center" in f.images:
+            rec.log("rig/center", self._jpeg(f.images["center"]))
         if f.disparity is not None:
-            d = f.disparity
-            rec.log("disparity", self._jpeg(colorize(d, 0.0, self.cfg.max_disp)))
+            rec.log("disparity", self._jpeg(colorize(f.disparity, 0.0, self.cfg.max_disp)))
             if f.log_sigma is not None:
                 sigma = np.exp(np.asarray(f.log_sigma, np.float32))
                 hi = float(np.percentile(sigma, 99)) if sigma.size else 1.0
                 rec.log("uncertainty", self._jpeg(colorize(sigma, 0.0, hi, cv2.COLORMAP_MAGMA)))
-            if f.focal_px > 0 and f.baseline_m > 0:
-                h, w = d.shape
-                cam = (f.focal_px, w, h)
-                if cam != self._last_camera:
-                    # the world is the center camera's frame: x right, y down, z forward
-                    rec.log("world", rr.ViewCoordinates.RDF, static=True)
-                    rec.log(
-                        "world/camera",
-                        rr.Pinhole(focal_length=f.focal_px, width=w, height=h,
-                                   camera_xyz=rr.ViewCoordinates.RDF),
-                        static=True,
-                    )
-                    self._last_camera = cam
-                    self._last_depth = -1e18  # a new camera model: show its depth at once
-                if now - self._last_depth >= self.cfg.depth_every_s:
-                    self._last_depth = now
-                    depth = depth_from_disparity(d, f.focal_px, f.baseline_m)
-                    mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
-                    rec.log("world/camera/depth", rr.DepthImage(mm, meter=1000.0))
-                    colour = f.images.get("center")
-                    if colour is not None and colour.shape[:2] == d.shape:
-                        pts, cols = point_cloud(depth, colour, f.focal_px, self.cfg.points_stride)
-                        rec.log("world/points", rr.Points3D(pts, colors=cols, radii=0.004))
         for path, value in f.scalars.items():
             rec.log(path, rr.Scalars(float(value)))
+        # what the viewer shows of this set now is logged: the latency ends here; the side views,
+        # depth and points (every side_every_s / depth_every_s) follow it
         self.last_log_ns = time.monotonic_ns()
         if f.grab_ns is not None and f.images:
             self.last_latency_s = (self.last_log_ns - f.grab_ns) / 1e9
+        if f.images and self.cfg.flush_views and self.cfg.sink in ("connect", "serve"):
+            rec.flush(timeout_sec=0.0)  # start sending the view frame now, do not wait
+        sides = [v for v in f.images if v != "center"]
+        if sides and now - self._last_side >= self.cfg.side_every_s:
+            self._last_side = now
+            for view in sides:
+                rec.log(f"rig/{view}", self._jpeg(f.images[view]))
+        if f.disparity is not None and f.focal_px > 0 and f.baseline_m > 0:
+            self._log_depth(f, now)
+
+    def _log_depth(self, f: StreamFrame, now: float) -> None:
+        """The pinhole (static, when it changed), and every ``depth_every_s`` the depth image
+        and the point cloud, at most ``depth_width`` px wide."""
+        import rerun as rr
+
+        rec = self._rec
+        colour = f.images.get("center")
+        full_w = colour.shape[1] if colour is not None else f.disparity.shape[1]
+        d, colour = depth_size(f.disparity, colour, self.cfg.depth_width)
+        h, w = d.shape
+        focal = f.focal_px * w / full_w  # the focal length at the depth image's size
+        cam = (focal, w, h)
+        if cam != self._last_camera:
+            # the world is the center camera's frame: x right, y down, z forward
+            rec.log("world", rr.ViewCoordinates.RDF, static=True)
+            rec.log("world/camera", rr.Pinhole(focal_length=focal, width=w, height=h,
+                                               camera_xyz=rr.ViewCoordinates.RDF), static=True)
+            self._last_camera = cam
+            self._last_depth = -1e18  # a new camera model: show its depth at once
+        if now - self._last_depth < self.cfg.depth_every_s:
+            return
+        self._last_depth = now
+        depth = depth_from_disparity(d, f.focal_px, f.baseline_m)  # d: px of the full size
+        mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
+        rec.log("world/camera/depth", rr.DepthImage(mm, meter=1000.0))
+        if colour is not None:
+            pts, cols = point_cloud(depth, colour, focal, self.cfg.points_stride)
+            rec.log("world/points", rr.Points3D(pts, colors=cols, radii=0.004))
 
 
 def _rotation_text(cfg: StreamConfig) -> str:

@@ -82,30 +82,40 @@ def test_live_view_shows_newer_sets_while_a_training_step_is_blocked(tmp_path, b
         assert in_step.wait(120), "the first training step never started"
         live.start()
         # three sets shown while the step still holds the lock: inference did not queue
-        assert wait_until(lambda: len(frames) >= 3)
+        assert wait_until(lambda: len(views(frames)) >= 3)
         assert not release.is_set() and loop.stats.steps_run == 0
-        seqs = [live_seq(f, sets) for f in frames]
+        shown = views(frames)
+        seqs = [live_seq(f, sets) for f in shown]
         assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # always a newer set
-        for f, seq in zip(frames, seqs, strict=True):
+        for f, seq in zip(shown, seqs, strict=True):
             assert f.grab_ns == sets.grabs[seq]  # the grab time of the set it shows
-            assert f.step == 0
-            assert f.disparity.shape == (64, 128) and np.isfinite(f.disparity).all()
+            assert f.step == 0 and f.paced
+            # inferred at half the working size (the default scale 2), sent at that size
+            assert f.disparity.shape == (32, 64) and np.isfinite(f.disparity).all()
             assert set(f.images) == {"left", "center", "right"}
-            assert "eval/epe" in f.scalars
+        # each view frame is followed by its metrics, a scalar frame at the same capture time
+        assert wait_until(lambda: any("eval/epe" in f.scalars for f in frames))
+        first = next(f for f in frames if "eval/epe" in f.scalars)
+        assert first.capture_time_s == frames[frames.index(first) - 1].capture_time_s
         # the metrics went back to the loop (the summary's live history)
         assert wait_until(lambda: len(loop.stats.live_history) >= 3)
         assert loop.stats.live_history[0][0] == 0 and loop.stats.live_metrics
         release.set()
         # the trainer publishes its weights after each step; the live view takes them up
-        assert wait_until(lambda: live.step >= 1 and frames[-1].step >= 1)
+        assert wait_until(lambda: live.step >= 1 and views(frames)[-1].step >= 1)
         assert loop.done.wait(120) and loop.failed is None
     finally:
         release.set()
         assert live.stop(timeout_s=60)
         loop.stop(timeout_s=60)
     assert not live.alive and live.failed is None
-    assert live.shown == len(frames)
+    assert live.shown == len(views(frames))
     assert loop.summary()["live"]
+
+
+def views(frames: list) -> list:
+    """The view frames among submitted frames (the rest carry the metrics)."""
+    return [f for f in frames if f.images]
 
 
 def live_seq(frame, sets: SimSets) -> int:
@@ -121,12 +131,13 @@ def test_frames_carry_scene_geometry_and_metrics_against_ground_truth():
                     on_frame=frames.append, on_metrics=lambda s, m: metrics.append((s, m)))
     mv = sets()
     live.show(mv)
-    (f,) = frames
+    f, m = frames  # the view frame first, its metrics after it (off the grab → display path)
     assert f.grab_ns == max(mv.timestamps_ns.values())
     assert f.focal_px == pytest.approx(100.0) and f.baseline_m == pytest.approx(0.04)
-    # inferred at half size, shown at the working size
-    assert f.disparity.shape == f.log_sigma.shape == (64, 128)
-    assert metrics and metrics[0][1]["epe"] == f.scalars["eval/epe"]
+    # inferred at half size and sent at that size, in px of the working size
+    assert f.disparity.shape == f.log_sigma.shape == (32, 64)
+    assert not f.scalars and not m.images and m.capture_time_s == f.capture_time_s
+    assert metrics and metrics[0][1]["epe"] == m.scalars["eval/epe"]
     b = batch_of(mv)
     assert b.images["center"].shape == (1, 64, 128, 3) and b.gt_disparity.shape == (1, 64, 128)
     assert float(b.scales["right"][0]) == pytest.approx(1.0)
@@ -140,7 +151,7 @@ def test_a_set_that_does_not_fit_is_skipped_and_stop_is_clean():
     assert live.rejected == 2 and live.failed is None
     assert live.stop(timeout_s=60) and not live.alive
     shown = live.shown
-    assert live.shown == shown == len(frames)
+    assert live.shown == shown == len(views(frames))
 
 
 def test_stop_returns_while_no_set_arrives():
@@ -151,3 +162,26 @@ def test_stop_returns_while_no_set_arrives():
     live = LiveView(LiveViewConfig(), never, _trainer(), rate_hz=5.0).start()
     assert wait_until(lambda: live.alive)
     assert live.stop(timeout_s=60) and not live.alive and live.shown == 0
+
+
+def test_only_the_reference_pair_is_matched_and_its_disparity_is_in_working_size_px():
+    """The live view shows the center-right disparity only: it matches that pair alone (the
+    left pair cost inference time and showed nowhere), and scales the disparity it inferred at
+    1/scale back to px of the working size without resizing it."""
+    sets = SimSets(seed=13)
+    model = _trainer()
+    seen: list = []
+    real = model.predict
+
+    def predict(images):
+        out = real(images)
+        seen.append((set(images), out["right"][0][0, 0].numpy().copy()))
+        return out
+
+    model.predict = predict
+    frames: list = []
+    live = LiveView(LiveViewConfig(scale=2), sets, model, rate_hz=0.0, on_frame=frames.append)
+    live.show(sets())
+    ((views_in, low),) = seen
+    assert views_in == {"center", "right"}
+    np.testing.assert_allclose(frames[0].disparity, low * 2, rtol=1e-6)

@@ -309,3 +309,57 @@ def test_recording_verifies_after_sigterm_and_after_a_second_sigint(tmp_path, si
     out = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
     assert read_rrd(path).scalars("/loss/total")
+
+
+# -- the live view's frames: logged at once, drawn at the size they come in ------------------
+def test_a_paced_frame_is_logged_without_waiting_for_the_rate_limit(tmp_path):
+    """The live view paces itself: its frames skip the stream's rate-limit window (here a
+    minute), while an unpaced view frame still waits for it."""
+    path = tmp_path / "p.rrd"
+    s = RerunStream(StreamConfig(sink="save", path=str(path), rate_hz=1 / 60)).start()
+    t0 = time.monotonic()
+    for i in range(3):
+        f = _frame(i)
+        f.paced = True
+        s.submit(f)
+        assert wait_until(lambda i=i: s.logged == i + 1)
+        assert s.last_latency_s is not None
+    assert time.monotonic() - t0 < 60.0  # three frames inside one window
+    s.submit(_frame(3))  # not paced: held for the window
+    time.sleep(0.5)
+    assert s.logged == 3
+    s.close()  # the last view frame goes out at close
+    steps = [st for st, _ in read_rrd(path)._column("/rig/center", "EncodedImage:blob")]
+    assert steps == [0, 1, 2, 3]
+
+
+def test_disparity_is_drawn_at_its_size_and_depth_at_most_depth_width(tmp_path):
+    """A disparity at half the images' size (values in px of the full size) is drawn as it is;
+    the depth image and the pinhole are at most depth_width wide, with the focal scaled."""
+    path = tmp_path / "d.rrd"
+    s = RerunStream(StreamConfig(sink="save", path=str(path), rate_hz=0, depth_every_s=0,
+                                 depth_width=8)).start()
+    f = _frame(0, h=24, w=32, d=8.0)
+    f.disparity, f.log_sigma = np.full((12, 16), 8.0, np.float32), np.zeros((12, 16), np.float32)
+    s.submit(f)
+    assert wait_until(lambda: s.logged == 1)
+    s.close()
+    rec = read_rrd(path)
+    assert rec.image_sizes("/disparity") == [(12, 16, 3)]
+    assert rec.image_sizes("/uncertainty") == [(12, 16, 3)]
+    assert rec.image_sizes("/rig/center") == [(24, 32, 3)]
+    (depth,) = rec.depth_images("/world/camera/depth")
+    np.testing.assert_allclose(depth, np.full((6, 8), 100.0 * 0.04 / 8.0), rtol=1e-3)
+    (res,) = [r for _, r in rec._column("/world/camera", "Pinhole:resolution") if r]
+    (k,) = [m for _, m in rec._column("/world/camera", "Pinhole:image_from_camera") if m]
+    assert list(res[0]) == [8.0, 6.0]
+    assert k[0][0] == pytest.approx(100.0 * 8 / 32)  # focal at the depth image's width
+    pts = [p for _, p in rec._column("/world/points", "Points3D:positions") if p]
+    assert pts and len(pts[0]) == 2 * 2  # every 4th pixel of 8×6
+
+
+def test_batching_by_sink_a_minute_for_a_file_a_tenth_of_a_second_for_a_viewer():
+    assert RerunStream(StreamConfig(sink="save"))._batcher().flush_tick.total_seconds() == 60.0
+    viewer = RerunStream(StreamConfig(sink="connect"))._batcher()
+    assert viewer.flush_tick.total_seconds() == pytest.approx(0.1)
+    assert viewer.flush_num_bytes == 2 << 20

@@ -17,7 +17,7 @@ finetune:            # the learner's own configs: online.trainer.TrainConfig, Lo
   train: {preset: small, crop: [256, 512], batch: 2, lr: 1.0e-4}
   loss: {mode: full, w_photo: 1.0, w_unc: 0.01, w_mutual: 0.03, w_smooth: 0.03}
   loop: {checkpoint_dir: checkpoints, checkpoint_every: 50, torch_threads: 1}
-  live: {scale: 4}   # live view (online.liveview.LiveViewConfig): infer at 160×120, shown at 640×480
+  live: {scale: 4}   # live view (online.liveview.LiveViewConfig): infer (and draw the disparity) at 160×120
 rerun:
   sink: save
   path: rigd.rrd
