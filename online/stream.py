@@ -15,8 +15,8 @@ disparity and σ at the size they come in (the live view's inference size); the 
 depth image (uint16 mm, at most ``depth_width`` px wide) and the point cloud only every
 ``side_every_s`` / ``depth_every_s`` seconds; static data (coordinates, the pinhole, the
 blueprint) once per sink. The chunk batcher (``rr.ChunkBatcherConfig``) collects rows for
-``flush_tick_s`` or ``flush_bytes`` per entity: a minute for a file, so a recording holds few
-chunks of about the size ``rerun rrd optimize`` aims at, 0.1 s for a live viewer; and to a live
+``flush_tick_s`` or ``flush_bytes`` per entity: two minutes for a file, so a recording holds
+few chunks of about the size ``rerun rrd optimize`` aims at, 0.1 s for a live viewer; and to a live
 viewer each view frame is flushed as soon as it is logged (``flush_views``), not at the tick. :meth:`RerunStream.close` flushes and disconnects (which writes the
 .rrd footer); :meth:`RerunStream.abort` does the same, bounded, for an exit-now path (a second
 signal).
@@ -106,9 +106,11 @@ class StreamConfig:
     depth_width: int = setting(320, POSITIVE)
     side_every_s: float = setting(10.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = every view frame)"))
     depth_every_s: float = setting(10.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = every view frame)"))
-    # chunk batcher tick; 0 = by sink: 60 s for a file (a 2 s tick gave ~15× the chunks
-    # `rerun rrd stats` expects, "may be unoptimized"; at most that much is lost on a hard kill),
-    # 0.1 s for a live viewer
+    # chunk batcher tick; 0 = by sink: 120 s for a file, 0.1 s for a live viewer. Each tick cuts
+    # one chunk per entity, and `rerun rrd stats` calls a file "unoptimized" at 200 chunks over
+    # its lower bound (~24 entities here): a 2 s tick got there in a minute, 120 s keeps a
+    # 10-minute recording clear (longer ones: rotate_minutes, or `rerun rrd optimize`); at most
+    # a tick of data is lost on a hard kill
     flush_tick_s: float = setting(0.0, (lambda v: v >= 0, "seconds ≥ 0 (0 = by sink)"))
     # an entity's rows are flushed at this size too: 2 MiB, the chunk size `rerun rrd stats` and
     # `rerun rrd optimize` aim at (object-store profile), so images never wait a whole tick
@@ -328,7 +330,7 @@ class RerunStream:
 
         import rerun as rr
 
-        tick = self.cfg.flush_tick_s or (60.0 if self.cfg.sink == "save" else 0.1)
+        tick = self.cfg.flush_tick_s or (120.0 if self.cfg.sink == "save" else 0.1)
         return rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=tick),
                                      flush_num_bytes=int(self.cfg.flush_bytes))
 

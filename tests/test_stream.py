@@ -358,8 +358,8 @@ def test_disparity_is_drawn_at_its_size_and_depth_at_most_depth_width(tmp_path):
     assert pts and len(pts[0]) == 2 * 2  # every 4th pixel of 8×6
 
 
-def test_batching_by_sink_a_minute_for_a_file_a_tenth_of_a_second_for_a_viewer():
-    assert RerunStream(StreamConfig(sink="save"))._batcher().flush_tick.total_seconds() == 60.0
+def test_batching_by_sink_two_minutes_for_a_file_a_tenth_of_a_second_for_a_viewer():
+    assert RerunStream(StreamConfig(sink="save"))._batcher().flush_tick.total_seconds() == 120.0
     viewer = RerunStream(StreamConfig(sink="connect"))._batcher()
     assert viewer.flush_tick.total_seconds() == pytest.approx(0.1)
     assert viewer.flush_num_bytes == 2 << 20
