@@ -63,6 +63,19 @@ class Batch:
     def size(self) -> int:
         return int(self.seqs.shape[0])
 
+    def select(self, idx) -> Batch:
+        """The samples ``idx`` (an index array, a slice or a list) as a Batch of their own."""
+        def pick(x):
+            return None if x is None else x[idx]
+
+        return Batch(
+            images={v: a[idx] for v, a in self.images.items()},
+            scales={v: a[idx] for v, a in self.scales.items()},
+            gt_disparity=pick(self.gt_disparity),
+            occlusion=None if self.occlusion is None else {v: a[idx] for v, a in self.occlusion.items()},
+            seqs=self.seqs[idx], origins=self.origins[idx], grab_ns=pick(self.grab_ns),
+            proxy=pick(self.proxy), proxy_keep=pick(self.proxy_keep))
+
 
 def thumbnail(image: np.ndarray) -> np.ndarray:
     """(THUMB, THUMB) float32 grey thumbnail of an (H, W, 3) uint8 RGB image, levels 0–255."""

@@ -401,7 +401,7 @@ class FinetuneLoop:
             pass
         scenes = self.buffer.recent(self.cfg.n_eval_scenes)
         hold = self.buffer.holdout() or scenes
-        if hold is not None:
+        if hold is not None and not self._stop.is_set():
             from online.adapt import photometric_of
 
             self.heldback = to_tensors(hold, self.device)
@@ -411,18 +411,30 @@ class FinetuneLoop:
                      self.heldback_loss["before"], hold.size)
         if scenes is None or scenes.gt_disparity is None:
             return
-        self.eval_set = scenes
         t0 = time.monotonic()
-        self.start_metrics = self.evaluate(self.eval_set)
+        # scene by scene, so that a stop request waits for one scene's inference, never the
+        # whole set's (14 s at 640×480 on a loaded 2-core machine, longer than the 10 s stop
+        # bound: the process used to exit with this thread inside torch and abort)
+        self.start_metrics = self.evaluate(scenes, interruptible=True)
+        if self.start_metrics is None:
+            return
+        self.eval_set = scenes
         self.eval_time_s = time.monotonic() - t0
         if self.start_metrics:
             log.info("start: EPE %.3f px, Bad-2 %.2f %% on %d fixed scene(s)",
                      self.start_metrics["epe"], self.start_metrics["bad2"], self.eval_set.size)
 
-    def evaluate(self, batch: Batch) -> dict[str, float] | None:
-        with self._lock:
-            pred, _ = predict_reference(self.trainer, batch, self.device)
-        return score(pred, batch)
+    def evaluate(self, batch: Batch, interruptible: bool = False) -> dict[str, float] | None:
+        """EPE / Bad-t of the current weights on ``batch`` (None without ground truth), one
+        scene at a time; ``interruptible``: None as soon as a stop is requested."""
+        preds = []
+        for i in range(batch.size):
+            if interruptible and self._stop.is_set():
+                return None
+            with self._lock:
+                pred, _ = predict_reference(self.trainer, batch.select([i]), self.device)
+            preds.append(pred)
+        return score(np.concatenate(preds), batch) if preds else None
 
     def finish_summary(self) -> dict[str, object]:
         """Score the held-back scenes (rolling back to the start weights when the run made

@@ -138,3 +138,37 @@ def test_resume_order_and_fallbacks(tmp_path, monkeypatch):
     msg = resume(t3, ck, str(tmp_path / "bad.pt"), "small")
     assert "last_good.pt" in msg and t3.step_count == 11
     assert "--checkpoint" in msg and "not used" in msg  # and it says why the option was ignored
+
+
+def test_a_stop_during_the_start_evaluation_waits_for_one_scene_only(tmp_path, buffer, monkeypatch):
+    # the start-of-run evaluation at 640×480 outlasted the daemon's 10 s stop bound on a loaded
+    # machine; the process then exited with the thread inside torch and aborted (SIGABRT)
+    trainer = _trainer()
+    loop = _loop(tmp_path, buffer, trainer, max_steps=50)
+    loop.cfg.n_eval_scenes = 4
+    scored = []
+    real = finetune.predict_reference
+
+    def predict_then_stop(tr, batch, device=None):
+        scored.append(batch.size)
+        loop._stop.set()  # SIGTERM arrives while the first scene is being scored
+        return real(tr, batch, device)
+
+    monkeypatch.setattr(finetune, "predict_reference", predict_then_stop)
+    loop.start()
+    assert loop.done.wait(120), "loop did not finish"
+    assert loop.failed is None, loop.failed
+    assert scored == [1], "the evaluation went on past the stop request"
+    assert loop.start_metrics is None and loop.eval_set is None
+    assert loop.stats.steps_run == 0
+    assert loop.stop(timeout_s=5.0)
+    assert (tmp_path / "ck" / LATEST).exists()  # the shutdown checkpoint is still written
+
+
+def test_batch_select_keeps_every_field_of_the_chosen_samples(buffer):
+    b = buffer.recent(4)
+    one = b.select([2])
+    assert one.size == 1 and one.seqs[0] == b.seqs[2]
+    np.testing.assert_array_equal(one.images["left"][0], b.images["left"][2])
+    np.testing.assert_array_equal(one.gt_disparity[0], b.gt_disparity[2])
+    assert one.scales["right"][0] == b.scales["right"][2]

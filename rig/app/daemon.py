@@ -289,6 +289,15 @@ class Daemon:
             self.pipeline.stop(timeout_s=min(2.0, bound / 4))
             self.live.stop(timeout_s=min(3.0, bound / 4))  # before the summary and the stream
             ok = self.loop.stop(timeout_s=max(1.0, left() - 2.5))
+            if not ok and self.loop.alive:
+                # returning would end the interpreter with the training thread inside torch,
+                # which aborts the process (SIGABRT, "terminate called without an active
+                # exception"); close the recording, then leave at once with status 1
+                log.error("the training step did not finish within the %.0f s stop bound: "
+                          "exiting without a shutdown checkpoint (latest.pt keeps the last "
+                          "periodic one)", bound)
+                self.stream.close(timeout_s=max(0.5, min(2.0, left() - 0.5)))
+                _hard_exit(bound)
             # the start evaluation timed the same work; 1.5× for a busier machine
             fits = 1.5 * self.loop.eval_time_s + 2.0 < left()
             if self.loop.failed is None and ok and (fits or not signalled):
