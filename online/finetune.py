@@ -263,7 +263,8 @@ class FinetuneLoop:
         self.eval_time_s = 0.0  # how long scoring the fixed evaluation set took at the start
         self.start_step = trainer.step_count
         self._start_state = copy.deepcopy(self._good_state)
-        self.heldback: dict | None = None  # the held-back scenes' trainer batch
+        self.heldback: list[dict] | None = None  # the held-back scenes, one trainer batch each
+        self.eval_interrupted = False  # a stop came before the start evaluation finished
         self.heldback_loss: dict[str, float] = {}
         self.rolled_back_at_end = False
         tc = trainer.cfg  # the trainer owns batch and crop; the crop is cut to the buffer's size
@@ -401,16 +402,25 @@ class FinetuneLoop:
             pass
         scenes = self.buffer.recent(self.cfg.n_eval_scenes)
         hold = self.buffer.holdout() or scenes
-        if hold is not None and not self._stop.is_set():
+        if hold is not None:
             from online.adapt import photometric_of
 
-            self.heldback = to_tensors(hold, self.device)
-            with self._lock:
-                self.heldback_loss["before"] = photometric_of(self.trainer, [self.heldback])
-            log.info("held-back photometric loss at start: %.4f on %d scene(s)",
-                     self.heldback_loss["before"], hold.size)
+            # one scene at a time, for the same reason as the evaluation below
+            per_scene = [to_tensors(hold.select([i]), self.device) for i in range(hold.size)]
+            losses: list[float] = []
+            for b in per_scene:
+                if self._stop.is_set():
+                    break
+                with self._lock:
+                    losses.append(photometric_of(self.trainer, [b]))
+            if len(losses) == len(per_scene):
+                self.heldback = per_scene
+                self.heldback_loss["before"] = float(np.mean(losses))
+                log.info("held-back photometric loss at start: %.4f on %d scene(s)",
+                         self.heldback_loss["before"], hold.size)
         if scenes is None or scenes.gt_disparity is None:
             return
+        self.eval_interrupted = True  # until the evaluation below completes
         t0 = time.monotonic()
         # scene by scene, so that a stop request waits for one scene's inference, never the
         # whole set's (14 s at 640×480 on a loaded 2-core machine, longer than the 10 s stop
@@ -418,6 +428,7 @@ class FinetuneLoop:
         self.start_metrics = self.evaluate(scenes, interruptible=True)
         if self.start_metrics is None:
             return
+        self.eval_interrupted = False
         self.eval_set = scenes
         self.eval_time_s = time.monotonic() - t0
         if self.start_metrics:
@@ -444,7 +455,7 @@ class FinetuneLoop:
             from online.adapt import photometric_of
 
             with self._lock:
-                after = photometric_of(self.trainer, [self.heldback])
+                after = photometric_of(self.trainer, self.heldback)
             self.heldback_loss["after"] = after
             if self.cfg.rollback_at_end and after > self.heldback_loss["before"]:
                 with self._lock:
@@ -474,6 +485,7 @@ class FinetuneLoop:
             "last_loss": st.last_loss,
             "live": [list(r) for r in list(st.live_history)],  # the live view appends meanwhile
             "heldback_loss": dict(self.heldback_loss),
+            "eval_interrupted": self.eval_interrupted,
             "rolled_back_at_end": self.rolled_back_at_end,
         }
 

@@ -160,6 +160,7 @@ def test_a_stop_during_the_start_evaluation_waits_for_one_scene_only(tmp_path, b
     assert loop.failed is None, loop.failed
     assert scored == [1], "the evaluation went on past the stop request"
     assert loop.start_metrics is None and loop.eval_set is None
+    assert loop.summary()["eval_interrupted"]
     assert loop.stats.steps_run == 0
     assert loop.stop(timeout_s=5.0)
     assert (tmp_path / "ck" / LATEST).exists()  # the shutdown checkpoint is still written

@@ -165,6 +165,8 @@ def format_summary(result: dict) -> str:
     elif s:
         lines.append(f"  disparity error at start: EPE {s['epe']:.3f} px, Bad-2 {s['bad2']:.2f} % "
                      "(not re-scored: the stop left no time)")
+    elif result.get("eval_interrupted"):
+        lines.append("  disparity error not measured: stopped before the start evaluation ended")
     else:
         lines.append("  no ground truth on this rig: disparity error not measured")
     return "\n".join(lines)
