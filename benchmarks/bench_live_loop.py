@@ -6,20 +6,32 @@ Baseline in the same run: the same trainer stepping on buffer samples with nothi
 capture and streaming cost the trainer on this machine.
 
 End-to-end latency: ``time.monotonic_ns()`` at grab of the scene shown → the streaming thread's
-log call for it (includes the wait for the next show step, inference, colour maps, point cloud),
-p50 and p95. Recording size: .rrd bytes per minute of the run, and ``rerun rrd verify`` on it.
+log call for it, p50 / p95 / max, and split at each hand-over (grab → the live view holds the
+decoded set; its inference and hand-over; waiting in the stream; colour maps, JPEG and the Rerun
+calls). A save sink writes its chunks a batcher tick later (``rerun.flush_tick_s``); a live
+viewer sink flushes each view frame as it is logged (``rerun.flush_views``), so the log call is
+when the frame leaves for the viewer. The stream and live-view settings are the rig file's
+(``rerun:``, ``finetune.live:``), with the sink forced to ``save``.
 
-    python -m benchmarks.bench_live_loop [--quick] [--rig FILE] [--duration S]
+Recording size: .rrd bytes per minute of the run; ``rerun rrd verify`` on it, and whether
+``rerun rrd stats`` calls it unoptimized. Run it with the machine as it is and say how loaded it
+was: the JSON keeps the 1-minute load average at the end of the live run.
+
+    python -m benchmarks.bench_live_loop [--quick] [--rig FILE] [--duration S] [--keep-rrd PATH]
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
+import re
+import shutil
 import statistics
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -73,37 +85,66 @@ def isolated(cfg, n_steps: int) -> dict[str, float]:
     return {"step_s": st["median_s"], "infer_s": inf["median_s"]}
 
 
-def live(cfg, duration_s: float) -> dict[str, float]:
-    """The daemon in-process for ``duration_s``, streaming to an .rrd in a temp folder."""
-    from online.stream import RerunStream, StreamConfig
+def live(cfg, duration_s: float, keep_rrd: str | None = None) -> dict[str, object]:
+    """The daemon in-process for ``duration_s``, streaming to an .rrd in a temp folder (copied
+    to ``keep_rrd`` when given). Latency per shown set, split at each hand-over (s):
+    ``to_show`` grab → the live view holds the decoded set; ``infer`` its inference, scoring
+    and hand-over; ``in_stream`` waiting in the stream (rate limit, the thread's wake-up);
+    ``log`` colour maps, JPEG encoding and the Rerun calls."""
+    from online.liveview import LiveView
+    from online.stream import RerunStream
     from rig.app.daemon import Daemon, DaemonOptions
     from rig.app.sdnotify import Notifier
 
-    latencies: list[float] = []
-    real = RerunStream._log_frame
+    marks: dict[int, dict[str, int]] = {}  # grab_ns → hand-over name → monotonic ns
+    real_show, real_submit, real_log = LiveView.show, RerunStream.submit, RerunStream._log_frame
 
-    def timed(self, f):
-        real(self, f)
-        if f.grab_ns is not None and f.images:
-            latencies.append((self.last_log_ns - f.grab_ns) / 1e9)
+    def show(self, mv):
+        marks.setdefault(int(max(mv.timestamps_ns.values())), {})["show"] = time.monotonic_ns()
+        real_show(self, mv)
 
-    RerunStream._log_frame = timed
+    def submit(self, f):
+        if f.grab_ns is not None and f.images and f.grab_ns in marks:
+            marks[f.grab_ns]["submit"] = time.monotonic_ns()
+        return real_submit(self, f)
+
+    def log_frame(self, f):
+        t0 = time.monotonic_ns()
+        real_log(self, f)
+        if f.grab_ns is not None and f.images and f.grab_ns in marks:
+            marks[f.grab_ns].update(log0=t0, log1=self.last_log_ns)
+
+    LiveView.show, RerunStream.submit, RerunStream._log_frame = show, submit, log_frame
     try:
         with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmp:
             cfg.finetune.loop.checkpoint_dir = str(Path(tmp) / "ck")
+            rrd = Path(tmp) / "b.rrd"
             opts = DaemonOptions(duration_s=duration_s,
-                                 stream=StreamConfig(sink="save", path=str(Path(tmp) / "b.rrd")))
+                                 stream=replace(cfg.rerun, sink="save", path=str(rrd),
+                                                rotate_mb=None, rotate_minutes=None, keep=None))
             d = Daemon(cfg, opts, notifier=Notifier(None))
             t0 = time.monotonic()
             d.run(threading.Event())
             wall = time.monotonic() - t0
-            rrd_bytes = (Path(tmp) / "b.rrd").stat().st_size
-            verify = _rrd_verify(Path(tmp) / "b.rrd")
+            rrd_bytes = rrd.stat().st_size
+            verify, optimized = _rrd_verify(rrd), _rrd_stats(rrd)
+            if keep_rrd:
+                shutil.copy(rrd, keep_rrd)
     finally:
-        RerunStream._log_frame = real
+        LiveView.show, RerunStream.submit, RerunStream._log_frame = real_show, real_submit, real_log
     r = d.result
     times = list(d.loop.stats.step_times)
     rate = d.loop.stats.steps_per_s if len(times) > 2 else r["steps_run"] / wall
+    marks = dict(sorted(marks.items()))  # grab order
+    done = [m for g, m in marks.items() if "log1" in m and "submit" in m and g > 0]
+    parts = {
+        "total": [(m["log1"] - g) / 1e9 for g, m in marks.items() if m in done],
+        "to_show": [(m["show"] - g) / 1e9 for g, m in marks.items() if m in done],
+        "infer": [(m["submit"] - m["show"]) / 1e9 for m in done],
+        "in_stream": [(m["log0"] - m["submit"]) / 1e9 for m in done],
+        "log": [(m["log1"] - m["log0"]) / 1e9 for m in done],
+    }
+    latencies = parts["total"]
     return {
         "steps": r["steps_run"],
         "steps_per_s": rate,
@@ -114,9 +155,15 @@ def live(cfg, duration_s: float) -> dict[str, float]:
         "e2e_p95_s": float(np.percentile(latencies, 95)) if latencies else float("nan"),
         "e2e_max_s": max(latencies) if latencies else float("nan"),
         "n_latency": len(latencies),
+        "latencies_s": [round(x, 3) for x in latencies],  # in grab order
+        "breakdown_median_s": {k: statistics.median(v) for k, v in parts.items() if v},
+        "breakdown_p95_s": {k: float(np.percentile(v, 95)) for k, v in parts.items() if v},
+        "live_infer_s": r.get("live_infer_s", float("nan")),
+        "load_avg_1min": os.getloadavg()[0],
         "rrd_bytes": rrd_bytes,
         "rrd_mb_per_min": rrd_bytes / 1e6 / (wall / 60.0),
         "rrd_verify": verify,
+        "rrd_optimized": optimized,
     }
 
 
@@ -133,18 +180,40 @@ def _rrd_verify(path: Path) -> str:
     return "ok" if r.returncode == 0 else (r.stdout + r.stderr).strip()[-200:]
 
 
+def _rrd_stats(path: Path) -> str:
+    """``rerun rrd stats`` on the recording: 'ok: N chunks, lower bound M' when it does not call
+    the file unoptimized, 'unoptimized: …' when it does (or 'no rerun CLI')."""
+    import subprocess
+
+    from online.rerun_server import rerun_executable
+
+    exe = rerun_executable()
+    if exe is None:
+        return "no rerun CLI"
+    r = subprocess.run([exe, "rrd", "stats", str(path)], capture_output=True, text=True)
+    text = r.stdout + r.stderr
+    if r.returncode != 0:
+        return text.strip()[-300:]
+    bound = re.search(r"lower bound:\s*([\d ]+) chunks", text)
+    eff = re.search(r"effective:\s*([\d ]+) chunks", text)
+    counts = (f"{eff.group(1).replace(' ', '')} chunks, lower bound "
+              f"{bound.group(1).replace(' ', '')}" if bound and eff else "no chunk analysis")
+    return f"{'unoptimized' if 'unoptimized' in text else 'ok'}: {counts}"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small images, short run")
     ap.add_argument("--rig", help="rig file (default: rig/examples/sim.yaml)")
     ap.add_argument("--duration", type=float, help="live run length in s")
+    ap.add_argument("--keep-rrd", metavar="PATH", help="copy the live run's .rrd here")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = _rig(a)
     n_steps = 5 if a.quick else 10
     duration = a.duration or (20.0 if a.quick else 90.0)
     iso = isolated(cfg, n_steps)
-    lv = live(cfg, duration)
+    lv = live(cfg, duration, a.keep_rrd)
     size = f"{cfg.rectify.width}x{cfg.rectify.height}"
     crop = f"{cfg.finetune.train.crop[1]}x{cfg.finetune.train.crop[0]}"
     iso_rate = 1.0 / iso["step_s"]
@@ -161,7 +230,10 @@ def main(argv: list[str] | None = None) -> None:
          "grab→log median s", "grab→log p95 s", "capture fps", ".rrd MB/min"],
         rows,
         extra={"quick": a.quick, "duration_s": duration, "isolated": iso, "live": lv,
-               "torch_threads": cfg.finetune.loop.torch_threads},
+               "torch_threads": cfg.finetune.loop.torch_threads,
+               "settings": {"image": size, "live_scale": cfg.finetune.live.scale,
+                            "rate_hz": cfg.rerun.rate_hz, "jpeg_quality": cfg.rerun.jpeg_quality,
+                            "depth_width": cfg.rerun.depth_width}},
     )
 
 

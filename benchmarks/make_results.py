@@ -28,7 +28,11 @@ Sections (``--only`` picks some; the default is all):
 - ``curve``: the default weights' training curve, from docs/results/train_small.json (made from
   the ``rigd train`` log with ``--train-log``);
 - ``faults``: the fault run's table from benchmarks/results/fault_run.json (written by
-  ``python -m benchmarks.fault_run``; this does not rerun it).
+  ``python -m benchmarks.fault_run``; this does not rerun it);
+- ``liveview``: the live view's grab → Rerun latency (p50 / p95 / max and where it goes) and
+  .rrd MB per minute beside issue 12's targets, from benchmarks/results/bench_live_loop.json
+  (benchmarks/liveview_results.py; written by ``python -m benchmarks.bench_live_loop``, not
+  rerun here).
 
 Outputs: ``OUT/results/*.json``, ``OUT/figures/*.png`` and the tables between the
 ``<!-- table:NAME -->`` … ``<!-- /table:NAME -->`` markers of ``OUT/RESULTS.md`` (the prose around
@@ -52,6 +56,7 @@ import numpy as np
 import torch
 
 from benchmarks import plotting
+from benchmarks.liveview_results import section_liveview  # noqa: F401 (a section, by name)
 from capture.multiview import Multiview
 from capture.recorder import SceneWriter, find_scenes, read_scene
 from capture.sim import SimConfig, SimRig
@@ -68,7 +73,7 @@ ROOT = Path(__file__).resolve().parent.parent
 TEST_SEED = 9001  # the held-out sim test set; training scenes use other seeds (sim-train.yaml: 1)
 LIVE_SEED = 9301
 SECTIONS = ("depth", "training", "ablation", "sim", "middlebury", "live", "curve", "bench",
-            "faults")
+            "faults", "liveview")
 ABLATION = [
     ("2 images", "2-images"),
     ("3 images, no cross", "3-no-cross"),
