@@ -185,3 +185,30 @@ def test_only_the_reference_pair_is_matched_and_its_disparity_is_in_working_size
     ((views_in, low),) = seen
     assert views_in == {"center", "right"}
     np.testing.assert_allclose(frames[0].disparity, low * 2, rtol=1e-6)
+
+
+def test_the_sim_examples_live_scale_keeps_the_default_weights_disparity_usable():
+    # at scale 4 the shipped weights were off by ~56 px on the 640×480 sim (its area-downscaled
+    # texture is finer per pixel than anything they were trained on): the viewer drew noise
+    from pathlib import Path
+
+    from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+    from rig.app.config import load_rig
+
+    cfg = load_rig(Path(__file__).resolve().parents[1] / "rig" / "examples" / "sim.yaml")
+    torch.set_num_threads(1)
+    model = Trainer(TrainConfig(preset="small"))
+    load_checkpoint(DEFAULT_WEIGHTS, model)
+    got = []
+    view = LiveView(cfg.finetune.live, lambda **_: None, model,
+                    on_metrics=lambda step, m: got.append(m))
+    for seed in (3, 4):
+        view.show(SimRig(SimConfig(width=640, height=480, focal_px=560.0, seed=seed)).capture())
+    assert len(got) == 2
+    full = LiveView(LiveViewConfig(scale=1), lambda **_: None, model,
+                    on_metrics=lambda step, m: got.append(m))
+    for seed in (3, 4):
+        full.show(SimRig(SimConfig(width=640, height=480, focal_px=560.0, seed=seed)).capture())
+    live_epe = np.mean([m["epe"] for m in got[:2]])
+    full_epe = np.mean([m["epe"] for m in got[2:]])
+    assert live_epe < 4.0 * full_epe + 1.0, (live_epe, full_epe)
