@@ -77,10 +77,33 @@ class LoopConfig:
     max_steps: int | None = setting(None, derived="the command line's --steps")
     n_eval_scenes: int = setting(4, NON_NEGATIVE)
     torch_threads: int = setting(1, POSITIVE)
+    # the training thread's nice increment (Linux, per thread; 0 = as the process): a higher
+    # value lets capture and the live view go first on a shared CPU, and training takes what
+    # they leave. bench_live_loop, 640×480 sim, live scale 2, 180 s, load ≈ 5 (a training run
+    # beside it): nice 0 → grab → Rerun p95 0.49 s, 0.166 steps/s; 5 → 0.47 s, 0.075; 10 →
+    # 0.38 s, 0.041 (the sim's own rendering takes what training gives up; a real camera's
+    # grab is cheap). 0 keeps the learner's share; raise it where the viewer lags
+    nice: int = setting(0, NON_NEGATIVE)
     seed: int = 0
     # at the end, keep the start weights when the run made the held-back photometric loss
     # worse (set for `rigd finetune --data`: a deployment set adapted offline)
     rollback_at_end: bool = False
+
+
+def lower_priority(increment: int) -> int | None:
+    """Raise the calling thread's nice value by ``increment`` (Linux: ``setpriority`` on a
+    thread id sets that thread only; threads it starts later inherit it). Returns the new
+    value, or None where the platform does not allow it (logged, never fatal)."""
+    if increment <= 0:
+        return None
+    try:
+        tid = threading.get_native_id()
+        now = os.getpriority(os.PRIO_PROCESS, tid)
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, now + increment))
+        return os.getpriority(os.PRIO_PROCESS, tid)
+    except (AttributeError, OSError) as e:
+        log.debug("training thread priority unchanged: %s", e)
+        return None
 
 
 @dataclass
@@ -320,6 +343,7 @@ class FinetuneLoop:
         import torch
 
         torch.set_num_threads(self.cfg.torch_threads)
+        lower_priority(self.cfg.nice)
         try:
             while not self._stop.is_set() and not self.buffer.wait_for(self.cfg.min_scenes, 0.2):
                 self.heartbeat = time.monotonic()

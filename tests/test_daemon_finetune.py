@@ -173,3 +173,22 @@ def test_batch_select_keeps_every_field_of_the_chosen_samples(buffer):
     np.testing.assert_array_equal(one.images["left"][0], b.images["left"][2])
     np.testing.assert_array_equal(one.gt_disparity[0], b.gt_disparity[2])
     assert one.scales["right"][0] == b.scales["right"][2]
+
+
+def test_lower_priority_changes_the_calling_thread_only():
+    import os
+    import threading
+
+    seen = {}
+
+    def worker():
+        seen["new"] = finetune.lower_priority(5)
+        seen["tid"] = threading.get_native_id()
+
+    before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join(30)
+    assert seen["new"] == min(19, before + 5)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
+    assert finetune.lower_priority(0) is None
