@@ -29,6 +29,7 @@ benchmarks/results/fault_run.json (``fault_run_quick.json`` with ``--quick``).
 from __future__ import annotations
 
 import argparse
+import json
 import random
 import shutil
 import signal
@@ -41,7 +42,7 @@ from pathlib import Path
 
 import yaml
 
-from benchmarks.common import report
+from benchmarks.common import RESULTS, report
 from benchmarks.faultkit import Child, Sample, folder_mb, git_state, proc_usage, span
 
 READY = r"ready: fine-tuning on"
@@ -328,6 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", help="work folder (default: a new temporary one, removed after)")
     ap.add_argument("--seed", type=int, help="seed of the random kill moments (0)")
     ap.add_argument("--name", help="results/NAME.json (fault_run, or fault_run_quick with --quick)")
+    ap.add_argument("--update", action="store_true",
+                    help="keep the phases of an existing results/NAME.json that this run skips "
+                         "(each phase records the commit it ran on)")
     args = ap.parse_args(argv)
     base = QUICK if args.quick else FaultRunConfig()
     over = {k: v for k, v in vars(args).items() if k in asdict(base) and v is not None}
@@ -344,8 +348,14 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)
-    rows = table_rows(res)
     name = args.name or ("fault_run_quick" if args.quick else "fault_run")
+    for phase in res.values():
+        phase["code"] = code
+    old = RESULTS / f"{name}.json"
+    if args.update and old.is_file():
+        prev = json.loads(old.read_text())
+        res = {**prev.get("results", {}), **res}
+    rows = table_rows(res)
     report(name, ["phase", "runs", "measured",
            "expected", "ok"], rows, {"config": asdict(cfg), "code": code, "results": res})
     return 0 if all(r[-1] for r in rows) else 1
