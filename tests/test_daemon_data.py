@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from capture.recorder import SceneWriter
+from capture.recorder import SceneWriter, find_scenes
 from capture.sim import SimConfig, SimRig
 from rig.app.commands import finetune as cmd
 from rig.app.config import load_rig
@@ -36,6 +36,22 @@ def test_finetunes_on_recorded_scenes(tmp_path):
     assert r["source_replayed"] >= 4  # every recorded scene was read (and cycled)
     assert r["start"] is not None and r["end"] is not None  # recorded ground truth scores it
     assert d.buffer.views == ["left", "center", "right"] and (d.buffer.height, d.buffer.width) == (64, 128)
+
+
+def test_recording_a_replayed_folder_writes_each_scene_once(tmp_path):
+    # --data replays its folder in a loop; --record used to write every lap again
+    data = tmp_path / "scenes"
+    _record(data, 3)
+    cfg = load_rig(tiny_rig(tmp_path))
+    out = tmp_path / "again"
+    d = Daemon(cfg, DaemonOptions(data_dir=str(data), steps=4, record_dir=str(out)),
+               notifier=Notifier(None))
+    assert d.run(threading.Event()) == 0
+    r = d.result
+    assert r["source_replayed"] > 3  # at least one scene came round a second time
+    assert r["recorded"] == len(find_scenes(out)) <= 3
+    assert r["record_duplicates"] >= 1
+    assert "duplicate(s) of recorded scenes not written" in cmd.format_summary(r)
 
 
 def test_a_one_scene_folder_adapts_with_held_back_loss_and_proxies(tmp_path, caplog):

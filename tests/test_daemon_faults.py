@@ -128,7 +128,9 @@ def test_camera_dropout_and_vanished_viewer_do_not_stop_training(tmp_path):
     assert r["stream_logged"] > 0 and r["stream_dropped_offline"] > 0
     # the scenes recorded alongside are all complete, and all of them were flushed at the stop
     scenes = find_scenes(tmp_path / "scenes")
-    assert len(scenes) == r["record_out"] == d.writer.written > 10
+    # (a repeat of a recorded scene is counted, not written: the tiny sim repeats its layout)
+    assert len(scenes) == d.writer.written == r["recorded"] > 0
+    assert d.writer.written + r["record_duplicates"] == r["record_out"] > 10
     assert read_scene(scenes[-1]).size == (64, 128)
     assert not list((tmp_path / "scenes").glob(".tmp-*"))
 

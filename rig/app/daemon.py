@@ -186,7 +186,9 @@ class Daemon:
         if self.opts.record_dir:
             from capture.recorder import SceneWriter
 
-            self.writer = SceneWriter(self.opts.record_dir)
+            # as `rigd capture`: a scene identical to one in the folder (a replayed --data
+            # folder, a frozen camera, a second run into the same folder) is counted, not written
+            self.writer = SceneWriter(self.opts.record_dir, dedupe=True)
             record = self._record
             log.info("recording rectified scenes to %s", self.opts.record_dir)
         self.pipeline = Pipeline(source, rectifier=rectifier, buffer=self.buffer, size=(h, w),
@@ -316,6 +318,7 @@ class Daemon:
         self.result["started_from"] = self.started_from
         if self.writer is not None:
             self.result["recorded"] = self.writer.written
+            self.result["record_duplicates"] = self.writer.duplicates
             self.result["recording_stopped"] = self.recording_stopped
         log.info("stopped in %.2f s", time.monotonic() - t0)
         failed = any(x.failed is not None

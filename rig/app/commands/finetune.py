@@ -154,12 +154,14 @@ def format_summary(result: dict) -> str:
                      f"({verdict})")
     if "recorded" in result:
         lines.append(f"  recorded {result['recorded']} scene(s)"
+                     + (f", {result['record_duplicates']} duplicate(s) of recorded scenes not "
+                        "written" if result.get("record_duplicates") else "")
                      + (f"; recording stopped: {result['recording_stopped']}"
                         if result.get("recording_stopped") else ""))
     s, e = result.get("start"), result.get("end")
     if s and e:
         lines.append(
-            f"  disparity error on {result.get('eval_scenes')} fixed sim scene(s): "
+            f"  disparity error on {result.get('eval_scenes')} fixed scene(s): "
             f"EPE {s['epe']:.3f} → {e['epe']:.3f} px, Bad-2 {s['bad2']:.2f} → {e['bad2']:.2f} %"
         )
     elif s:
