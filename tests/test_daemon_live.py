@@ -61,14 +61,23 @@ def test_recording_holds_every_entity_at_the_right_size(live_run):
     }
     assert expected <= rec.entities, expected - rec.entities
     assert rec.has_blueprint
-    for e in ("/rig/center", "/rig/right", "/disparity", "/uncertainty"):
+    for e in ("/rig/center", "/rig/right"):
         sizes = rec.image_sizes(e)
         assert sizes and all(sz == (64, 128, 3) for sz in sizes), (e, sizes)
+    # the live view draws disparity and σ at the size it inferred them: 1/scale of the views
+    # (LiveViewConfig's default scale, 2, in the tiny rig)
+    from online.liveview import LiveViewConfig
+
+    s = LiveViewConfig().scale
+    for e in ("/disparity", "/uncertainty"):
+        sizes = rec.image_sizes(e)
+        assert sizes and all(sz == (64 // s, 128 // s, 3) for sz in sizes), (e, sizes)
     depth = rec.depth_images("/world/camera/depth")[-1]
-    assert depth.shape == (64, 128)
+    assert depth.shape == (64 // s, 128 // s)  # the disparity's size, the pinhole scaled with it
     known = depth[depth > 0]
-    # Z = f·b/d with d in (0.5, 64] px: between 100·0.04/64 and 100·0.04/0.5 metres
-    assert known.size > 0 and known.min() >= 4.0 / 64 - 1e-6 and known.max() <= 8.0 + 1e-6
+    # Z = f·b/d with d in (0.5, 64·s] px of the views (the net's 64 px range at 1/s size): between
+    # 100·0.04/(64·s) and 100·0.04/0.5 metres
+    assert known.size > 0 and known.min() >= 4.0 / (64 * s) - 1e-6 and known.max() <= 8.0 + 1e-6
 
 
 def test_logged_values_are_what_the_loop_computed(live_run):
