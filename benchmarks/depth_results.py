@@ -223,7 +223,7 @@ def table_proxy(results: list[dict]) -> str:
 
 
 def run(quick: bool = False, weights: Path = DEFAULT_WEIGHTS, lr: float = 1e-4,
-        w_proxy: float = 0.2, threads: int = 1) -> dict:
+        w_proxy: float = LossConfig.w_proxy, threads: int = 1) -> dict:
     torch.set_num_threads(threads)
     n_sim = 2 if quick else 8
     size = (320, 240) if quick else (640, 480)

@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--lr-min", type=float, default=5e-5)
-    ap.add_argument("--w-proxy", type=float, default=0.2)
+    ap.add_argument("--w-proxy", type=float, default=LossConfig.w_proxy)
     ap.add_argument("--full-res-from", type=int, default=1500)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--checkpoint-every", type=int, default=100)

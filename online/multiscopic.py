@@ -81,8 +81,11 @@ class LossConfig:
     # Multiscopic proxy distillation (online/proxy.py): weight of the robust L1 to the
     # cross-checked SGBM labels, at full resolution, wherever a batch carries them (the ring
     # buffer and `rigd train` compute them once per scene). 0 = the paper's loss exactly.
-    # 0.2: the default weights were trained with it (benchmarks/train_default.py).
-    w_proxy: float = 0.2
+    # 0.5: the default weights' continuation run was trained with it (0.2 before it,
+    # benchmarks/train_default.py); with the one-sided labels (ProxyConfig.one_sided) adapting
+    # the step-2400 weights on the Middlebury triplets (200 steps) gave Bad-2 4.28 % at 0.5
+    # against 4.7 % at 0.2 with cross-checked labels only
+    w_proxy: float = 0.5
 
     def levels(self, step: int | None) -> tuple[int, ...]:
         """The pyramid levels at optimizer step ``step`` (None: the configured pyramid)."""
