@@ -79,20 +79,23 @@ def _occluded(mv: Multiview) -> np.ndarray | None:
     return np.logical_or.reduce([np.asarray(m, bool) for m in mv.occlusion.values()])
 
 
+def _view_tensors(mv: Multiview, views) -> dict[str, torch.Tensor]:
+    """The views' (1, 3, H, W) float images in [0, 1]."""
+    return {v: torch.from_numpy(mv.images[v]).permute(2, 0, 1).float().div(255)[None]
+            for v in views}
+
+
 def net_predict(trainer: Trainer, mv: Multiview) -> np.ndarray:
     """Center–right disparity in reference px (bf16 autocast on CPU, as the daemon)."""
-    t = {v: torch.from_numpy(mv.images[v]).permute(2, 0, 1).float().div(255)[None]
-         for v in ("center", "right")}
-    d = trainer.predict(t)["right"][0][0, 0].numpy()
+    d = trainer.predict(_view_tensors(mv, ("center", "right")))["right"][0][0, 0].numpy()
     return d / float(mv.scale("right"))
 
 
 def net_predict_sides(trainer: Trainer, mv: Multiview) -> np.ndarray:
     """Both side pairs matched, each pixel from the pair with the smaller σ (what ``rigd
     infer`` writes with a left image), in reference px."""
-    views = [v for v in ("left", "center", "right") if v in mv.images]
-    t = {v: torch.from_numpy(mv.images[v]).permute(2, 0, 1).float().div(255)[None] for v in views}
-    out = trainer.predict(t)
+    out = trainer.predict(_view_tensors(mv, [v for v in ("left", "center", "right")
+                                             if v in mv.images]))
     d, _ = fuse_sides(out, {v: float(mv.scale(v)) for v in out})
     return d[0, 0].numpy()
 

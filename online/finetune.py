@@ -444,20 +444,19 @@ class FinetuneLoop:
                          self.heldback_loss["before"], hold.size)
         if scenes is None or scenes.gt_disparity is None:
             return
-        self.eval_interrupted = True  # until the evaluation below completes
         t0 = time.monotonic()
         # scene by scene, so that a stop request waits for one scene's inference, never the
         # whole set's (14 s at 640×480 on a loaded 2-core machine, longer than the 10 s stop
         # bound: the process used to exit with this thread inside torch and abort)
         self.start_metrics = self.evaluate(scenes, interruptible=True)
         if self.start_metrics is None:
+            # None also when no scene has a valid ground-truth pixel: only a stop interrupts
+            self.eval_interrupted = self._stop.is_set()
             return
-        self.eval_interrupted = False
         self.eval_set = scenes
         self.eval_time_s = time.monotonic() - t0
-        if self.start_metrics:
-            log.info("start: EPE %.3f px, Bad-2 %.2f %% on %d fixed scene(s)",
-                     self.start_metrics["epe"], self.start_metrics["bad2"], self.eval_set.size)
+        log.info("start: EPE %.3f px, Bad-2 %.2f %% on %d fixed scene(s)",
+                 self.start_metrics["epe"], self.start_metrics["bad2"], self.eval_set.size)
 
     def evaluate(self, batch: Batch, interruptible: bool = False) -> dict[str, float] | None:
         """EPE / Bad-t of the current weights on ``batch`` (None without ground truth), one

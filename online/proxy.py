@@ -98,7 +98,7 @@ def multiscopic_proxy(images: dict[str, np.ndarray], scales: dict[str, float],
         return np.where(ok, d, 0.0).astype(np.float32), ok
     (dr, okr), (dl, okl) = maps
     both = okr & okl & (np.abs(dr - dl) <= cfg.tolerance_px)
-    keep = _reliable(both | (okr ^ okl) if cfg.one_sided else both, center, cfg)
+    keep = _reliable((both | (okr ^ okl)) if cfg.one_sided else both, center, cfg)
     value = np.where(both, 0.5 * (dr + dl), np.where(okr, dr, dl))
     proxy = np.where(keep, value, 0.0).astype(np.float32)
     return proxy, keep

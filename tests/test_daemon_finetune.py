@@ -192,3 +192,14 @@ def test_lower_priority_changes_the_calling_thread_only():
     assert seen["new"] == min(19, before + 5)
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before
     assert finetune.lower_priority(0) is None
+
+
+def test_a_start_evaluation_without_valid_ground_truth_is_not_called_interrupted(
+        tmp_path, buffer, monkeypatch):
+    # score() is None when no scene has a valid ground-truth pixel: the summary must then say
+    # "no ground truth", not "stopped before the start evaluation ended"
+    loop = _loop(tmp_path, buffer, _trainer(), max_steps=1)
+    monkeypatch.setattr(finetune, "score", lambda pred, batch: None)
+    _run(loop)
+    assert loop.start_metrics is None
+    assert not loop.summary()["eval_interrupted"]
