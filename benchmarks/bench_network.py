@@ -6,6 +6,9 @@ OpenCV StereoSGBM on the same images (the baseline every ratio is against, same 
   multiscopic loss with the full-resolution level and the proxy term (the proxy itself is
   computed once per scene, not per step), backward and Adam — what one online fine-tuning
   step costs; the small preset's coarse part alone (no refinement) is a row of its own;
+- forward, guided: the multiscopic proxy of the views (two SGBM runs) and the forward with it
+  as the hint (online/guide.py) — what ``rigd infer`` and ``rigd eval`` cost with the default
+  weights;
 - variants: fp32 (NCDHW), fp32 + channels_last_3d, bf16 autocast + channels_last_3d (the
   default on CPU; the disparity regression stays fp32);
 - accuracy of bf16: the small preset is trained briefly on sim scenes in fp32, then the same
@@ -30,6 +33,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import report
+from online.guide import scene_guides
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
 from online.network import MultiscopicNet, NetPreset, count_parameters, get_preset, match
@@ -98,7 +102,14 @@ def bench_net(preset: str | NetPreset, variant: str, mv, repeat: int, step: bool
     def fwd():
         tr.predict({"center": images["center"], "right": images["right"]})
 
+    def fwd_guided():  # what `rigd infer` pays: the proxy (two SGBM runs), then the net
+        g = scene_guides(mv.images, {"left": 1.0, "right": 1.0})
+        tr.predict({"center": images["center"], "right": images["right"]},
+                   {"right": g["right"]})
+
     out = {"forward": time_it(fwd, repeat, warmup=warmup)}
+    if tr.guided:
+        out["forward_guided"] = time_it(fwd_guided, repeat, warmup=warmup)
     if step:
         out["step"] = time_it(lambda: tr.step(batch), repeat, warmup=warmup)
     out["params"] = count_parameters(tr.net)
@@ -159,6 +170,11 @@ def main() -> None:
                          res["forward"]["cpu_s"], res["step"]["min_s"], res["step"]["cpu_s"],
                          res["forward"]["min_s"] / base, res["step"]["min_s"] / base,
                          res["params"]])
+            if "forward_guided" in res:
+                fg = res["forward_guided"]
+                rows.append([f"{label}, guided (+ the proxy per frame)", f"{h}x{w}", variant,
+                             fg["min_s"], fg["cpu_s"], "", "", fg["min_s"] / base, "",
+                             res["params"]])
         if (h, w) == SIZES[0] or args.paper_large:
             paper_variants = ["bf16+cl3d"] if args.quick else ["fp32", "bf16+cl3d"]
             for variant in paper_variants:

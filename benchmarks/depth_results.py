@@ -29,6 +29,7 @@ from capture.multiview import Multiview
 from online.adapt import AdaptConfig, ProxiedScene, adapt
 from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 from online.fusion import fuse_sides
+from online.guide import pair_guides
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
 from online.regions import REGIONS, metrics_by_region, region_masks
@@ -85,19 +86,36 @@ def _view_tensors(mv: Multiview, views) -> dict[str, torch.Tensor]:
             for v in views}
 
 
-def net_predict(trainer: Trainer, mv: Multiview) -> np.ndarray:
-    """Center–right disparity in reference px (bf16 autocast on CPU, as the daemon)."""
-    d = trainer.predict(_view_tensors(mv, ("center", "right")))["right"][0][0, 0].numpy()
+def _guides(mv: Multiview, ps: ProxiedScene | None, views) -> dict[str, torch.Tensor] | None:
+    """The scene's proxy as each pair's hint (online/guide.py), or None (unguided)."""
+    if ps is None:
+        return None
+    return pair_guides(torch.from_numpy(ps.proxy)[None, None], torch.from_numpy(ps.keep)[None, None],
+                       {v: torch.tensor([float(mv.scale(v))]) for v in views}, views)
+
+
+def net_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None) -> np.ndarray:
+    """Center–right disparity in reference px (bf16 autocast on CPU, as the daemon); with the
+    scene's proxy ``ps`` as the hint of a guided net."""
+    d = trainer.predict(_view_tensors(mv, ("center", "right")),
+                        _guides(mv, ps, ["right"]))["right"][0][0, 0].numpy()
     return d / float(mv.scale("right"))
 
 
-def net_predict_sides(trainer: Trainer, mv: Multiview) -> np.ndarray:
+def net_predict_sides(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None) -> np.ndarray:
     """Both side pairs matched, each pixel from the pair with the smaller σ (what ``rigd
-    infer`` writes with a left image), in reference px."""
-    out = trainer.predict(_view_tensors(mv, [v for v in ("left", "center", "right")
-                                             if v in mv.images]))
+    infer`` writes with a left image), in reference px; ``ps`` as in :func:`net_predict`."""
+    views = [v for v in ("left", "center", "right") if v in mv.images]
+    out = trainer.predict(_view_tensors(mv, views),
+                          _guides(mv, ps, [v for v in views if v != "center"]))
     d, _ = fuse_sides(out, {v: float(mv.scale(v)) for v in out})
     return d[0, 0].numpy()
+
+
+def proxy_fused_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene) -> np.ndarray:
+    """No learning in the fusion: the proxy where it is kept, the unguided net elsewhere (the
+    baseline the guided refinement must beat)."""
+    return np.where(ps.keep, ps.proxy, net_predict(trainer, mv))
 
 
 def sgbm_predict(mv: Multiview) -> np.ndarray:
@@ -153,9 +171,15 @@ def evaluate(name: str, scenes: list[Multiview], weights: Path, adapt_cfg: Adapt
     base = trainer_from(weights, w_proxy, lr)
     res["default"] = score_set(lambda mv: net_predict(base, mv), scenes)
     res["default_sides"] = score_set(lambda mv: net_predict_sides(base, mv), scenes)
+    ps = proxied(scenes)
+    res["proxy"] = proxy_quality(scenes, ps)
+    by = {id(mv): p for mv, p in zip(scenes, ps, strict=True)}
+    res["proxy_fused"] = score_set(lambda mv: proxy_fused_predict(base, mv, by[id(mv)]), scenes)
+    if base.guided:
+        res["guided"] = score_set(lambda mv: net_predict(base, mv, by[id(mv)]), scenes)
+        res["guided_sides"] = score_set(lambda mv: net_predict_sides(base, mv, by[id(mv)]),
+                                        scenes)
     if adapt_cfg is not None:
-        ps = proxied(scenes)
-        res["proxy"] = proxy_quality(scenes, ps)
         variants = [("adapted", w_proxy)] + ([("adapted_paper_loss", 0.0)] if ablate else [])
         for label, wp in variants:
             tr = trainer_from(weights, wp, lr)
@@ -164,12 +188,16 @@ def evaluate(name: str, scenes: list[Multiview], weights: Path, adapt_cfg: Adapt
             if label == "adapted":
                 res["adapted_sides"] = score_set(lambda mv, tr=tr: net_predict_sides(tr, mv),
                                                  scenes)
+                if tr.guided:
+                    res["adapted_guided"] = score_set(
+                        lambda mv, tr=tr: net_predict(tr, mv, by[id(mv)]), scenes)
             res[label]["adaptation"] = {"steps": rep.steps, "heldback_before": rep.heldback_before,
                                         "heldback_after": rep.heldback_after,
                                         "rolled_back": rep.rolled_back, "w_proxy": wp}
             print(f"[depth] {name} {label}: {rep.line()}", flush=True)
     res["time_s"] = time.monotonic() - t0
-    m = {k: res[k]["mean"] for k in ("sgbm", "default", "adapted") if k in res}
+    m = {k: res[k]["mean"] for k in ("sgbm", "default", "guided", "adapted", "adapted_guided")
+         if k in res}
     print(f"[depth] {name}: " + " | ".join(
         f"{k} EPE {v['all_epe']:.3f} Bad-2 {v['all_bad2']:.2f}" for k, v in m.items()), flush=True)
     return res
@@ -190,7 +218,11 @@ def table_summary(results: list[dict]) -> str:
               "default_sides": "rigd default weights, both pairs by σ",
               "adapted": "rigd after adaptation (+ proxy)",
               "adapted_sides": "rigd after adaptation, both pairs by σ",
-              "adapted_paper_loss": "rigd after adaptation (paper loss only)"}
+              "adapted_paper_loss": "rigd after adaptation (paper loss only)",
+              "proxy_fused": "proxy where kept, else default weights (no learning)",
+              "guided": "rigd default weights, guided by the proxy",
+              "guided_sides": "rigd default weights, guided, both pairs by σ",
+              "adapted_guided": "rigd after adaptation, guided by the proxy"}
     for r in results:
         for k, label in labels.items():
             if k not in r:
@@ -205,7 +237,7 @@ def table_summary(results: list[dict]) -> str:
 
 def table_scenes(r: dict) -> str:
     """Per scene of one set: EPE / Bad-2 of each method."""
-    methods = [k for k in ("sgbm", "default", "adapted", "adapted_sides") if k in r]
+    methods = [k for k in ("sgbm", "default", "guided", "adapted", "adapted_guided") if k in r]
     head = " | ".join(f"{k} EPE | {k} Bad-2" for k in methods)
     lines = [f"| scene | {head} |", "| --- |" + " --- |" * (2 * len(methods))]
     for i, row in enumerate(r["sgbm"]["scenes"]):

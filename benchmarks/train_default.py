@@ -29,6 +29,7 @@ import torch
 from benchmarks.common import shared_data_dir
 from online.adapt import ProxiedScene, sample_batch
 from online.checkpoint import load_checkpoint, save_checkpoint
+from online.guide import pair_guides
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
@@ -82,16 +83,24 @@ def real_triplets(step: int) -> list[ProxiedScene]:
 
 
 def validate(trainer: Trainer, scenes: list[ProxiedScene]) -> dict[str, float]:
-    """Mean EPE / Bad-2 of the center–right prediction over ``scenes`` (GT > 0 pixels)."""
-    epe, bad2 = [], []
+    """Mean EPE / Bad-2 of the center–right prediction over ``scenes`` (GT > 0 pixels); for a
+    guided net also with the scene's proxy as the hint (``g_epe``, ``g_bad2``)."""
+    rows: dict[str, list[float]] = {}
     for s in scenes:
         t = {v: torch.from_numpy(s.images[v]).permute(2, 0, 1).float().div(255)[None]
              for v in ("center", "right")}
-        d = trainer.predict(t)["right"][0][0, 0].numpy() / s.scales["right"]
-        m = disparity_metrics(d, s.extra["gt"])
-        epe.append(m["epe"])
-        bad2.append(m["bad2"])
-    return {"epe": float(np.mean(epe)), "bad2": float(np.mean(bad2))}
+        runs = {"": None}
+        if trainer.guided:
+            runs["g_"] = pair_guides(torch.from_numpy(s.proxy)[None, None],
+                                     torch.from_numpy(s.keep)[None, None],
+                                     {"right": torch.tensor([float(s.scales["right"])])},
+                                     ["right"])
+        for tag, guides in runs.items():
+            d = trainer.predict(t, guides)["right"][0][0, 0].numpy() / s.scales["right"]
+            m = disparity_metrics(d, s.extra["gt"])
+            rows.setdefault(tag + "epe", []).append(m["epe"])
+            rows.setdefault(tag + "bad2", []).append(m["bad2"])
+    return {k: float(np.mean(v)) for k, v in rows.items()}
 
 
 def lr_at(step: int, total: int, lr: float, lr_min: float, warmup: int = 200) -> float:
@@ -122,6 +131,9 @@ def main(argv=None) -> int:
     ap.add_argument("--real-fraction", type=float, default=0.0,
                     help="share of stage-2 batches drawn from the real triplets alone (their "
                          "ground truth unused); 0 = sampled with the sim scenes by count")
+    ap.add_argument("--train-only", choices=("all", "refine"), default="all",
+                    help="refine: train the refinement stages alone (the coarse part frozen, "
+                         "BatchNorm on its statistics): no backward through the 3D convs")
     ap.add_argument("--real-from", type=int, default=0, help="first step of --real-fraction")
     ap.add_argument("--schedule-from", type=int, default=0,
                     help="step where the warm-up + cosine schedule starts (the --init weights' "
@@ -137,6 +149,10 @@ def main(argv=None) -> int:
         load_checkpoint(out / "last.pt", trainer)
     elif args.init:
         load_checkpoint(Path(args.init), trainer)
+    if args.train_only == "refine":
+        for name, prm in trainer.net.named_parameters():
+            prm.requires_grad_(name.startswith("refinement."))
+        trainer.cfg.freeze_bn = True
     print(f"start at step {trainer.step_count}", flush=True)
 
     t0 = time.monotonic()
@@ -177,13 +193,17 @@ def main(argv=None) -> int:
             rec["val_real"] = validate(trainer, real1)
             print(f"step {trainer.step_count}: sim EPE {rec['val_sim']['epe']:.3f} "
                   f"Bad-2 {rec['val_sim']['bad2']:.2f} | real EPE {rec['val_real']['epe']:.3f} "
-                  f"Bad-2 {rec['val_real']['bad2']:.2f} | total {terms['total']:.4f} "
+                  f"Bad-2 {rec['val_real']['bad2']:.2f} | guided sim "
+                  f"{rec['val_sim'].get('g_epe', float('nan')):.3f} / "
+                  f"{rec['val_sim'].get('g_bad2', float('nan')):.2f} real "
+                  f"{rec['val_real'].get('g_epe', float('nan')):.3f} / "
+                  f"{rec['val_real'].get('g_bad2', float('nan')):.2f} | total {terms['total']:.4f} "
                   f"proxy {terms.get('proxy', 0):.3f} dt {rec['dt']:.2f}", flush=True)
         log.write(json.dumps(rec) + "\n")
         log.flush()
         if trainer.step_count % args.checkpoint_every == 0:
             save_checkpoint(out / "last.pt", trainer)
-        if trainer.step_count % 1000 == 0:
+        if trainer.step_count % 500 == 0:
             save_checkpoint(out / f"step_{trainer.step_count}.pt", trainer)
     save_checkpoint(out / "last.pt", trainer)
     print(f"saved {out / 'last.pt'} at step {trainer.step_count}", flush=True)

@@ -166,8 +166,10 @@ def preset_of(payload: dict) -> NetPreset:
 
 def _check_preset(path, payload: dict, want: NetPreset) -> None:
     got = preset_of(payload)
-    # max_disp may differ: the weights do not depend on it for the "disparity" upsampling
-    same = asdict(got) | {"max_disp": 0} == asdict(want) | {"max_disp": 0}
+    # max_disp may differ: the weights do not depend on it for the "disparity" upsampling;
+    # unguided weights load into a guided net (the guide's channels start at zero, refine.py)
+    loose = {"max_disp": 0, "guided": want.guided if not got.guided else got.guided}
+    same = asdict(got) | loose == asdict(want) | {"max_disp": 0}
     if got.name != want.name or not same:
         raise DataError(f"checkpoint {path}: expected network preset {want.name!r}, found "
                         f"{got.name!r}; pass --preset {got.name} or another checkpoint")

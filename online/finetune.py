@@ -162,12 +162,19 @@ def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
 
 
 def predict_reference(trainer, batch: Batch, device=None) -> tuple[np.ndarray, np.ndarray]:
-    """Center disparity (B, H, W) px in reference-baseline units and log σ (B, H, W)."""
+    """Center disparity (B, H, W) px in reference-baseline units and log σ (B, H, W); a
+    batch with the proxy guides a guided net."""
     import torch
 
+    from online.guide import pair_guides
+
     t = to_tensors(batch, device)
+    guides = None
+    if "proxy" in t:  # the slot's proxy: a guided net takes it as its hint (online/refine.py)
+        sides = [v for v in t["images"] if v != "center"]
+        guides = pair_guides(t["proxy"].float(), t["proxy_keep"].bool(), t["scales"], sides)
     with torch.no_grad():
-        out = trainer.predict(t["images"])
+        out = trainer.predict(t["images"]) if guides is None else trainer.predict(t["images"], guides)
     ref = reference_view(list(out))
     disp, log_sigma = out[ref]
     s = batch.scales[ref].reshape(-1, 1, 1)

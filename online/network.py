@@ -61,6 +61,8 @@ class NetPreset:
     refine: channels of each edge-aware refinement stage (online/refine.py), coarsest first;
         () = none. Two stages bring the 1/4 maps to full resolution with sub-pixel detail.
     refine_dilations: the dilated residual blocks of every refinement stage.
+    guided: the refinement stages also take a sparse disparity hint (the multiscopic SGBM
+        proxy, online/refine.py); without one they run as unguided stages.
     """
 
     name: str
@@ -81,6 +83,7 @@ class NetPreset:
     hourglass_up: str = "deconv"
     refine: tuple[int, ...] = ()
     refine_dilations: tuple[int, ...] = (1, 2, 4, 8, 1)
+    guided: bool = False
 
     def __post_init__(self) -> None:
         if self.hourglass_up not in ("deconv", "trilinear"):
@@ -134,6 +137,7 @@ PRESETS: dict[str, NetPreset] = {
         hourglass_up="trilinear",
         refine=(24, 16),
         refine_dilations=(1, 2, 4, 8, 1),
+        guided=True,
     ),
 }
 
@@ -326,7 +330,7 @@ class MultiscopicNet(nn.Module):
         n_cost = p.max_disp if p.upsample == "cost" else p.max_disp // 4
         # the uncertainty head: one 3×3 conv over the (D-channel) cost slice stack
         self.uncertainty = nn.Conv2d(n_cost, 1, 3, padding=1)
-        self.refinement = (Refinement(p.refine, p.refine_dilations, LOG_SIGMA_LIMIT)
+        self.refinement = (Refinement(p.refine, p.refine_dilations, LOG_SIGMA_LIMIT, p.guided)
                            if p.refine else None)
         self._init_weights()
         if channels_last:
@@ -360,9 +364,17 @@ class MultiscopicNet(nn.Module):
                 nn.init.zeros_(stage.head.weight)
                 nn.init.zeros_(stage.head.bias)
 
-    def forward(self, center: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
-        """center, right: (B, 3, H, W) in [0, 1], H and W multiples of ``divisor``.
-        Returns disparity (B, 1, H, W) in px (≥ 0, ≤ max_disp) and log σ (B, 1, H, W)."""
+    @property
+    def guided(self) -> bool:
+        """Whether the net takes a disparity hint (``forward``'s ``guide``)."""
+        return self.refinement is not None and self.preset.guided
+
+    def forward(self, center: Tensor, right: Tensor,
+                guide: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """center, right: (B, 3, H, W) in [0, 1], H and W multiples of ``divisor``; guide:
+        (B, 2, H, W) hint disparity px and its validity in {0, 1} (guided presets; ignored
+        otherwise; None = no hint). Returns disparity (B, 1, H, W) in px (≥ 0, ≤ max_disp)
+        and log σ (B, 1, H, W)."""
         if center.ndim != 4 or center.shape[1] != 3 or center.shape != right.shape:
             raise ValueError(
                 f"expected center and right (B, 3, H, W) of one shape, got "
@@ -394,7 +406,8 @@ class MultiscopicNet(nn.Module):
         with torch.autocast(device_type=out.device.type, enabled=False):
             disp, log_sigma = self._regress(out.float().contiguous(), h, w)
         if self.refinement is not None:
-            disp, log_sigma = self.refinement(disp, log_sigma, center, right)
+            disp, log_sigma = self.refinement(disp, log_sigma, center, right,
+                                              guide if self.guided else None)
             if disp.shape[-2:] != (h, w):  # one stage: 1/2 → full, bilinearly
                 disp = F.interpolate(disp * 2.0, (h, w), mode="bilinear", align_corners=False)
                 log_sigma = F.interpolate(log_sigma, (h, w), mode="bilinear", align_corners=False)
@@ -470,10 +483,13 @@ def pad_to(x: Tensor, k: int) -> tuple[Tensor, tuple[int, int]]:
 
 
 def match_many(
-    net: nn.Module, center: Tensor, sides: dict[str, Tensor]
+    net: nn.Module, center: Tensor, sides: dict[str, Tensor],
+    guides: dict[str, Tensor] | None = None,
 ) -> dict[str, tuple[Tensor, Tensor]]:
     """Match ``center`` (B, 3, H, W) against several side views in as few forward passes as
     possible: pairs whose right-frame shapes agree (left+right; top+bottom) share one batch.
+    guides: view → (B, 2, H, W) hint [disparity px in that pair's units, valid] in the
+    center's frame (:func:`online.guide.pair_guides`); a view without one gets no hint.
     Returns view → (disparity (B, 1, H, W) px in that pair's own units, log σ (B, 1, H, W))."""
     if center.ndim != 4 or center.shape[1] != 3:
         raise ValueError(f"expected center (B, 3, H, W), got {tuple(center.shape)}")
@@ -496,7 +512,12 @@ def match_many(
         ss = torch.cat([framed[v][1] for v in views], 0)
         cs, _ = pad_to(cs, k)
         ss, _ = pad_to(ss, k)
-        disp, log_sigma = net(cs, ss)
+        gs = None
+        if guides and any(v in guides for v in views):
+            gs = torch.cat([to_right_frame(guides[v], v) if v in guides
+                            else center.new_zeros(b, 2, h, w) for v in views], 0)
+            gs = F.pad(gs, (0, cs.shape[-1] - w, 0, cs.shape[-2] - h))  # zeros: no hint
+        disp, log_sigma = net(cs, ss) if gs is None else net(cs, ss, gs)
         disp, log_sigma = disp[..., :h, :w], log_sigma[..., :h, :w]
         for i, v in enumerate(views):
             sl = slice(i * b, (i + 1) * b)

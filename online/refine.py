@@ -8,7 +8,18 @@ in HITNet, Tankovich et al. CVPR 2021) doubles the resolution of the maps and pr
 residual from what a matcher can see at that scale:
 
     input  = [ D / D_norm,  s / S_LIMIT,  I_c,  I_r(u − D),  |I_c − I_r(u − D)| ]   (11 ch)
+    with a guide G of density g (guided stages), first D ← D + (G − D)·g, then 13 channels:
+           [ ... as above,  (G − D)·g / D_norm,  g ]
     output = D + ΔD (≥ 0),  s + Δs
+
+The guide (``guided`` stages) is a sparse disparity hint and its density: the multiscopic
+SGBM proxy (online/proxy.py) — the pixels where the two side pairs' classical matches agree,
+or where one pair sees what the other cannot. The coarse cost volume smears depth edges over
+up to 16 px (its hourglasses run at 1/16 resolution) and the photometric loss cannot pull them
+back where the background is hidden; the proxy has them to a pixel. Fed to the stage it is a
+cue, not a replacement: training drops it in random blocks and whole batches (online/trainer.py),
+so the stage learns to follow it where it is, to carry its edges into the holes, and to do
+without it (a guide of zeros is "no hint", and the stage then works as an unguided one).
 
 A dilated residual conv stack (receptive field ≈ 2·Σ dilations + 3 px) sees the image edges
 (where D may jump) and the local photometric error of the current D (which says which way to
@@ -47,28 +58,56 @@ class RefineStage(nn.Module):
     """One refinement stage at a fixed resolution (see the module docstring)."""
 
     IN_CHANNELS = 11
+    GUIDE_CHANNELS = 2
 
-    def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float):
+    def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
+                 guided: bool = False):
         super().__init__()
         self.limit = log_sigma_limit
+        self.guided = guided
         # channels_last (NHWC) activations: oneDNN's convolutions on CPU take NCHW input by
         # reordering it on every call; at full resolution those copies were a fifth of the
         # stage's time. Measured on a 256×512 three-view training step (bf16, one thread):
         # CPU time 1.77 → 1.47 s, forward 0.25 → 0.17 s. Same numbers up to float rounding.
         self.channels_last = True
-        self.stem = nn.Conv2d(self.IN_CHANNELS, ch, 3, padding=1)
+        self.stem = nn.Conv2d(self.IN_CHANNELS + (self.GUIDE_CHANNELS if guided else 0), ch, 3,
+                              padding=1)
         self.blocks = nn.Sequential(*[_DilatedBlock(ch, d) for d in dilations])
         self.head = nn.Conv2d(ch, 2, 3, padding=1)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Weights of an unguided stage (every checkpoint before the guide) load into a guided
+        # one with zero weights on the guide's channels: the stage computes what it did.
+        key = prefix + "stem.weight"
+        w = state_dict.get(key)
+        if self.guided and w is not None and w.shape[1] == self.IN_CHANNELS:
+            pad = w.new_zeros(w.shape[0], self.GUIDE_CHANNELS, *w.shape[2:])
+            state_dict[key] = torch.cat([w, pad], 1)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def forward(self, disp: Tensor, log_sigma: Tensor, center: Tensor,
-                right: Tensor) -> tuple[Tensor, Tensor]:
+                right: Tensor, guide: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """disp, log_sigma: (B, 1, h, w) at this level; center, right: (B, 3, h, w) images at
-        this level. Returns the refined (disp ≥ 0, log σ), same shapes."""
+        this level; guide: (B, 2, h, w) hint disparity (px at this level) and its density in
+        [0, 1] (guided stages; None = no hint). Returns the refined (disp ≥ 0, log σ)."""
+        if self.guided and guide is None:
+            guide = disp.new_zeros(disp.shape[0], 2, *disp.shape[-2:])
+        if self.guided:
+            # the hint takes the estimate's place where it is valid (soft where the pooled
+            # density is), and the stage sees where and by how much it moved the estimate:
+            # it then has the edges to a pixel where the proxy has them, and learns to fill
+            # its holes and to undo its rare wrong matches from the photometric error
+            valid = guide[:, 1:]
+            moved = (guide[:, :1] - disp) * valid
+            disp = disp + moved
         warped = sample_shifted(right, -disp)
-        x = torch.cat([disp / DISP_NORM, log_sigma / self.limit, center * 2.0 - 1.0,
-                       warped * 2.0 - 1.0, (center - warped).abs()], 1)
+        parts = [disp / DISP_NORM, log_sigma / self.limit, center * 2.0 - 1.0,
+                 warped * 2.0 - 1.0, (center - warped).abs()]
+        if self.guided:
+            parts += [moved / DISP_NORM, valid]
+        x = torch.cat(parts, 1)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         res = self.head(self.blocks(F.leaky_relu(self.stem(x), 0.2))).contiguous()
@@ -84,6 +123,17 @@ def upsample2(disp: Tensor, log_sigma: Tensor) -> tuple[Tensor, Tensor]:
     return up[:, :1], up[:, 1:]
 
 
+def pool_guide(guide: Tensor, k: int) -> Tensor:
+    """(B, 2, H, W) full-resolution guide [disparity px, valid 0/1] → (B, 2, H/k, W/k) at a
+    level pooled by ``k``: the mean of the valid hints (px of the level) and their density."""
+    if k == 1:
+        return guide
+    d, v = guide[:, :1], guide[:, 1:]
+    den = F.avg_pool2d(v, k)
+    num = F.avg_pool2d(d * v, k)
+    return torch.cat([num / den.clamp_min(1e-6) / k, den], 1)
+
+
 class Refinement(nn.Module):
     """Stages that double the resolution of (B, 1, h, w) coarse maps each: n stages give
     (B, 1, 2^n·h, 2^n·w), at most the images' (B, 3, H, W) size.
@@ -92,9 +142,10 @@ class Refinement(nn.Module):
     """
 
     def __init__(self, channels: tuple[int, ...], dilations: tuple[int, ...],
-                 log_sigma_limit: float):
+                 log_sigma_limit: float, guided: bool = False):
         super().__init__()
-        self.stages = nn.ModuleList(RefineStage(c, dilations, log_sigma_limit) for c in channels)
+        self.stages = nn.ModuleList(RefineStage(c, dilations, log_sigma_limit, guided)
+                                    for c in channels)
 
     @property
     def factor(self) -> int:
@@ -102,11 +153,13 @@ class Refinement(nn.Module):
         return 2 ** len(self.stages)
 
     def forward(self, disp: Tensor, log_sigma: Tensor, center: Tensor,
-                right: Tensor) -> tuple[Tensor, Tensor]:
+                right: Tensor, guide: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """guide: (B, 2, H, W) at the images' resolution (see :func:`pool_guide`), or None."""
         for stage in self.stages:
             disp, log_sigma = upsample2(disp, log_sigma)
             k = center.shape[-1] // disp.shape[-1]  # the level's pooling factor
             c = F.avg_pool2d(center, k) if k > 1 else center
             r = F.avg_pool2d(right, k) if k > 1 else right
-            disp, log_sigma = stage(disp, log_sigma, c, r)
+            g = pool_guide(guide, k) if guide is not None else None
+            disp, log_sigma = stage(disp, log_sigma, c, r, g)
         return disp, log_sigma

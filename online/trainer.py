@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field, fields
 import torch
 from torch import Tensor, nn
 
+from online.guide import drop_guide, pair_guides
 from online.multiscopic import LossConfig, loss_views, multiscopic_loss
 from online.network import MultiscopicNet, get_preset, match_many, with_max_disp
 from rig.errors import ConfigError
@@ -41,6 +42,14 @@ class TrainConfig:
     # small batch of one scene at a time; letting BN re-estimate its statistics from that
     # drove a well-trained net from 1.2 px to 10 px EPE within 30 steps (sim and Middlebury).
     freeze_bn: bool = False
+    # Guided refinement (online/refine.py, online/guide.py): where a batch carries the proxy,
+    # a guided net also takes it as a hint, dropped per sample (guide_drop_all) and per
+    # guide_block-px tile (guide_drop_block) in training steps so that the net learns to fill
+    # the holes and to run without one. False = never pass a hint.
+    guide: bool = True
+    guide_drop_all: float = 0.25
+    guide_drop_block: float = 0.5
+    guide_block: int = 32
 
     def __post_init__(self) -> None:
         if isinstance(self.loss, dict):
@@ -142,15 +151,33 @@ class Trainer:
                   for v, s in batch.get("scales", {}).items()}
         return images, scales
 
-    def _outputs(self, images: dict[str, Tensor], views) -> dict[str, tuple[Tensor, Tensor]]:
+    def _outputs(self, images: dict[str, Tensor], views,
+                 guides: dict[str, Tensor] | None = None) -> dict[str, tuple[Tensor, Tensor]]:
         with self._autocast():
-            return match_many(self.model, images["center"], {v: images[v] for v in views})
+            return match_many(self.model, images["center"], {v: images[v] for v in views},
+                              guides)
+
+    @property
+    def guided(self) -> bool:
+        """Whether this trainer passes hints to its net (a guided preset, ``cfg.guide``)."""
+        return self.cfg.guide and self.net.guided
+
+    def _guides(self, batch: dict, scales: dict[str, Tensor], views) -> dict[str, Tensor] | None:
+        """The batch's proxy as each pair's hint (dropped out in training mode), or None."""
+        if not self.guided or "proxy" not in batch:
+            return None
+        proxy = batch["proxy"].to(self.device).float()
+        keep = batch["proxy_keep"].to(self.device).bool()
+        if self.net.training:
+            keep = drop_guide(keep, self.cfg.guide_drop_all, self.cfg.guide_drop_block,
+                              self.cfg.guide_block)
+        return pair_guides(proxy, keep, scales, views)
 
     def _loss_terms(self, batch: dict) -> dict[str, Tensor]:
         images, scales = self._to_device(batch)
         sides = [v for v in images if v != "center"]
         views = loss_views(sides, self.cfg.loss.mode)
-        outputs = self._outputs(images, views)
+        outputs = self._outputs(images, views, self._guides(batch, scales, views))
         proxy = None
         if "proxy" in batch and self.cfg.loss.w_proxy > 0:
             proxy = (batch["proxy"].to(self.device).float(),
@@ -205,14 +232,20 @@ class Trainer:
         return result
 
     @torch.no_grad()
-    def predict(self, images: dict[str, Tensor]) -> dict[str, tuple[Tensor, Tensor]]:
+    def predict(self, images: dict[str, Tensor],
+                guides: dict[str, Tensor] | None = None) -> dict[str, tuple[Tensor, Tensor]]:
         """Eval mode, no grad: side view → (disparity px, log σ), each (B, 1, H, W), for every
-        side view in ``images`` (any H, W: padded and cropped back)."""
+        side view in ``images`` (any H, W: padded and cropped back). guides: view → (B, 2, H,
+        W) hints (online/guide.py; used by guided nets when ``cfg.guide``), None = none."""
         self.net.eval()
         imgs = {v: t.to(self.device).float().contiguous() for v, t in images.items()}
         views = [v for v in imgs if v != "center"]
+        if guides is not None and self.guided:
+            guides = {v: g.to(self.device).float() for v, g in guides.items()}
+        else:
+            guides = None
         with self._autocast():
-            out = match_many(self.net, imgs["center"], {v: imgs[v] for v in views})
+            out = match_many(self.net, imgs["center"], {v: imgs[v] for v in views}, guides)
         return {v: (d.float(), s.float()) for v, (d, s) in out.items()}
 
     @torch.no_grad()
@@ -244,6 +277,13 @@ class Trainer:
             for group in self.optimizer.param_groups:
                 group["lr"] = self.cfg.lr
                 group["betas"] = self.cfg.betas
+            # Adam's moments of a weight whose shape grew since (an unguided stage's stem
+            # loaded into a guided one): start those afresh rather than fail at the next step
+            for group in self.optimizer.param_groups:
+                for p in group["params"]:
+                    st = self.optimizer.state.get(p, {})
+                    if "exp_avg" in st and st["exp_avg"].shape != p.shape:
+                        del self.optimizer.state[p]
         self.step_count = int(sd.get("step", 0))
         self.skipped_steps = int(sd.get("skipped_steps", 0))
         if "scaler" in sd and self.scaler.is_enabled():

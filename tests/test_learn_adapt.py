@@ -7,6 +7,7 @@ import torch
 
 from capture.sim import SimConfig, SimRig
 from online.adapt import AdaptConfig, ProxiedScene, adapt, sample_batch, split_holdout
+from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig
 from online.trainer import TrainConfig, Trainer
@@ -19,9 +20,9 @@ def _scenes(n: int) -> list[ProxiedScene]:
             for i in range(n)]
 
 
-def _trainer(lr: float) -> Trainer:
+def _trainer(lr: float, max_disp: int | None = 16) -> Trainer:
     torch.manual_seed(0)
-    cfg = TrainConfig(preset="small", max_disp=16, lr=lr, batch=2, crop=(64, 128),
+    cfg = TrainConfig(preset="small", max_disp=max_disp, lr=lr, batch=2, crop=(64, 128),
                       loss=LossConfig(w_proxy=0.5, full_res_from_step=0))
     return Trainer(cfg, device="cpu")
 
@@ -55,7 +56,10 @@ def test_adaptation_that_hurts_is_rolled_back():
     scenes = _scenes(5)
     train, held = split_holdout(scenes, 5)
     assert len(train) == 4 and held == [scenes[4]]
-    tr = _trainer(1e-3)
+    tr = _trainer(1e-3, max_disp=None)  # the shipped weights' max disparity
+    # trained weights: a wrecked random-init net can match no worse than the random one did
+    # (its outputs saturate at a flat map that may even warp better)
+    load_checkpoint(DEFAULT_WEIGHTS, tr)
     adapt(tr, scenes, AdaptConfig(steps=10, crop=(64, 128)))
     good = {k: v.clone() for k, v in tr.net.state_dict().items()}
     for g in tr.optimizer.param_groups:

@@ -99,8 +99,9 @@ def test_match_many_equals_separate_matches(net):
     both = match_many(net, c, {"right": r, "left": left})
     for view, side in (("right", r), ("left", left)):
         d, s = match(net, c, side, view)
-        torch.testing.assert_close(both[view][0], d, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(both[view][1], s, atol=1e-5, rtol=1e-5)
+        # batch 2 and batch 1 may take different oneDNN kernels: float rounding, ≤ 1e-4 px
+        torch.testing.assert_close(both[view][0], d, atol=1e-4, rtol=1e-5)
+        torch.testing.assert_close(both[view][1], s, atol=1e-4, rtol=1e-5)
 
 
 def test_match_rejects_mismatched_views(net):

@@ -48,3 +48,11 @@ def apply_threads(args) -> None:
 
     if getattr(args, "threads", None):
         torch.set_num_threads(max(1, int(args.threads)))
+
+
+def add_guide_arg(p: argparse.ArgumentParser) -> None:
+    """``--no-guide``: run a guided net without its hint (the multiscopic SGBM proxy of the
+    views, online/guide.py), which saves the two SGBM runs per image set."""
+    p.add_argument("--no-guide", dest="guide", action="store_false",
+                   help="do not pass the views' multiscopic SGBM proxy to a guided net as its "
+                        "hint (faster: no SGBM runs; less accurate at depth edges)")

@@ -1,13 +1,14 @@
 """``rigd eval``: disparity metrics of a checkpoint or of StereoSGBM on scenes with ground truth.
 
 The center–reference pair (center–right when there is a right view) is matched at full
-resolution, as the paper evaluates; metrics per scene, then the per-scene mean. Table on
+resolution, as the paper evaluates (a guided net with the scene's multiscopic SGBM proxy as its
+hint unless ``--no-guide``); metrics per scene, then the per-scene mean. Table on
 stdout, JSON to ``--json``.
 """
 
 from __future__ import annotations
 
-from rig.app.commands.args import add_device_arg
+from rig.app.commands.args import add_device_arg, add_guide_arg
 
 
 def add_parser(subparsers) -> None:
@@ -25,6 +26,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--max-disp", type=int, default=None,
                    help="max disparity (net: the checkpoint's; sgbm: 64)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the results as JSON here")
+    add_guide_arg(p)
     add_device_arg(p)
     p.set_defaults(func=run)
 

@@ -20,8 +20,9 @@ import torch
 
 from online.checkpoint import load_network, resolve_checkpoint
 from online.data import SceneDataset
+from online.guide import scene_guides
 from online.metrics import METRIC_NAMES, disparity_metrics, mean_metrics
-from online.network import match
+from online.network import match_many
 from online.sgbm import sgbm_disparity
 from online.trainer import resolve_device
 from rig.app.commands.args import apply_threads
@@ -83,8 +84,16 @@ def run(args) -> int:
         if method == "sgbm":
             pred = sgbm_disparity(_to_rgb_u8(c), _to_rgb_u8(s), max_disp)
         else:
+            guides = None
+            if args.guide and net.guided:  # the scene's own proxy as the hint (guide.py)
+                views = {v: _to_rgb_u8(x) for v, x in item["images"].items()
+                         if v in ("left", "center", "right")}
+                guides = {v: g.to(device) for v, g in scene_guides(
+                    views, {v: float(item["scales"].get(v, 1.0)) for v in views
+                            if v != "center"}).items() if v == side}
             with torch.no_grad():
-                d, _ = match(net, c[None].to(device), s[None].to(device), side)
+                d, _ = match_many(net, c[None].to(device), {side: s[None].to(device)},
+                                  guides)[side]
             pred = d[0, 0].float().cpu().numpy()
         dt = time.perf_counter() - t0
         gt = item["disparity"][0].numpy() * item["scales"].get(side, 1.0)  # own-pair px
@@ -98,7 +107,9 @@ def run(args) -> int:
                         "data-set scenes")
     mean = mean_metrics([m for _, m in rows])
     mean["time_s"] = float(np.mean([m["time_s"] for _, m in rows]))
-    print(f"method {method}" + (f"  checkpoint {ckpt}" if ckpt else "") + f"  max disp {max_disp}")
+    guided = method == "net" and args.guide and net.guided
+    print(f"method {method}" + (" guided by the multiscopic SGBM proxy" if guided else "")
+          + (f"  checkpoint {ckpt}" if ckpt else "") + f"  max disp {max_disp}")
     print(format_table(rows, mean))
     if bad:
         print(f"{len(rows)} scene(s) evaluated, {bad} bad scene(s) skipped (see the warnings)")

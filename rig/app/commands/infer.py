@@ -4,12 +4,14 @@ Writes to OUT_DIR: ``disparity.png`` (16-bit, disparity × 256, the KITTI conven
 ``disparity.npy`` (float32 px), ``disparity_color.png`` (turbo colour map, near = warm),
 ``uncertainty.png`` (8-bit, log σ mapped linearly from [-6, 6]) and ``uncertainty.npy``
 (float32 σ). With a LEFT image both pairs are matched and each pixel keeps the estimate with
-the smaller σ (the left pair is assumed to have the same baseline as the right one).
+the smaller σ (the left pair is assumed to have the same baseline as the right one). A guided
+net (the default weights) also takes the views' multiscopic SGBM proxy as its hint
+(online/guide.py; ``--no-guide`` skips it).
 """
 
 from __future__ import annotations
 
-from rig.app.commands.args import add_device_arg
+from rig.app.commands.args import add_device_arg, add_guide_arg
 
 
 def add_parser(subparsers) -> None:
@@ -23,6 +25,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("-o", "--out", required=True, metavar="OUT_DIR")
     p.add_argument("--checkpoint", default=None, help="default: online/weights/small.pt")
     p.add_argument("--max-disp", type=int, default=None, help="override the checkpoint's")
+    add_guide_arg(p)
     add_device_arg(p)
     p.set_defaults(func=run)
 

@@ -20,6 +20,7 @@ import torch
 
 from online.checkpoint import load_network, resolve_checkpoint
 from online.fusion import fuse_sides
+from online.guide import scene_guides
 from online.network import LOG_SIGMA_LIMIT, match_many
 from online.trainer import resolve_device
 from rig.app.commands.args import apply_threads
@@ -89,8 +90,13 @@ def run(args) -> int:
     net = load_network(resolve_checkpoint(args.checkpoint), device, max_disp=args.max_disp)
     t = {v: torch.from_numpy(im).permute(2, 0, 1).float().div(255.0).contiguous()[None].to(device)
          for v, im in images.items()}
+    guides = None
+    if args.guide and net.guided:
+        guides = {v: g.to(device) for v, g in
+                  scene_guides(images, {v: 1.0 for v in images if v != "center"}).items()}
     with torch.no_grad():
-        out = match_many(net, t["center"], {v: x for v, x in t.items() if v != "center"})
+        out = match_many(net, t["center"], {v: x for v, x in t.items() if v != "center"},
+                         guides)
     disp, log_sigma = fuse_sides({v: out[v] for v in ("right", "left") if v in out})
     d = disp[0, 0].float().cpu().numpy()
     s = log_sigma[0, 0].float().cpu().numpy()

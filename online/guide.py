@@ -1,0 +1,55 @@
+"""The guide of the guided refinement (online/refine.py): the multiscopic SGBM proxy as a
+disparity hint for each pair, and the dropout that teaches the net to use it without copying it.
+
+The proxy is one map of the center view in reference px (online/proxy.py); pair ``v`` reads it
+in its own units, ``D_v = s_v · P`` (s_v: the pair's baseline in reference baselines).
+
+Shapes: proxy and keep (B, 1, H, W) (reference px; bool); scales view → (B,); a guide
+(B, 2, H, W) = [disparity px of the pair, valid in {0, 1}] in the center's frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from online.proxy import ProxyConfig, multiscopic_proxy
+
+
+def pair_guides(proxy: Tensor, keep: Tensor, scales: dict[str, Tensor],
+                views) -> dict[str, Tensor]:
+    """view → (B, 2, H, W) guide of that pair from the reference-px proxy."""
+    valid = keep.to(proxy.dtype)
+    out = {}
+    for v in views:
+        s = scales[v].to(proxy).view(-1, 1, 1, 1) if v in scales else 1.0
+        out[v] = torch.cat([proxy * valid * s, valid], 1)
+    return out
+
+
+def drop_guide(keep: Tensor, p_all: float, p_block: float, block: int,
+               generator: torch.Generator | None = None) -> Tensor:
+    """Training dropout of the hint's mask (B, 1, H, W) bool: each sample loses the whole
+    hint with probability ``p_all``, else each ``block``×``block`` tile with probability
+    ``p_block``. The loss still sees the whole proxy: the net must fill the dropped tiles
+    from the images and the hints around them, and work with no hint at all."""
+    b, _, h, w = keep.shape
+    dev = keep.device
+    whole = torch.rand(b, 1, 1, 1, generator=generator) >= p_all
+    tiles = torch.rand(b, 1, -(-h // block), -(-w // block), generator=generator) >= p_block
+    tiles = F.interpolate(tiles.float(), scale_factor=block, mode="nearest")[..., :h, :w] > 0
+    return keep & whole.to(dev) & tiles.to(dev)
+
+
+def scene_guides(images: dict[str, np.ndarray], scales: dict[str, float],
+                 cfg: ProxyConfig | None = None) -> dict[str, Tensor]:
+    """Inference: the proxy of one set of views (H, W, 3) uint8 (left/center/right; scales
+    s_k) as each side pair's (1, 2, H, W) guide. Costs two SGBM runs (one with one side)."""
+    proxy, keep = multiscopic_proxy(images, scales, cfg or ProxyConfig())
+    p = torch.from_numpy(proxy)[None, None]
+    k = torch.from_numpy(keep)[None, None]
+    sides = [v for v in images if v != "center"]
+    return pair_guides(p, k, {v: torch.tensor([float(scales.get(v, 1.0))]) for v in sides},
+                       sides)
