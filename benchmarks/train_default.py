@@ -131,9 +131,9 @@ def main(argv=None) -> int:
     ap.add_argument("--real-fraction", type=float, default=0.0,
                     help="share of stage-2 batches drawn from the real triplets alone (their "
                          "ground truth unused); 0 = sampled with the sim scenes by count")
-    ap.add_argument("--train-only", choices=("all", "refine"), default="all",
-                    help="refine: train the refinement stages alone (the coarse part frozen, "
-                         "BatchNorm on its statistics): no backward through the 3D convs")
+    ap.add_argument("--train-only", choices=("all", "refine", "guide"), default="all",
+                    help="TrainConfig.trainable: refine = the refinement and guided stages "
+                         "alone; guide = the guided stage alone (the unguided net unchanged)")
     ap.add_argument("--real-from", type=int, default=0, help="first step of --real-fraction")
     ap.add_argument("--schedule-from", type=int, default=0,
                     help="step where the warm-up + cosine schedule starts (the --init weights' "
@@ -143,16 +143,13 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     loss = LossConfig(w_proxy=args.w_proxy, full_res_from_step=args.full_res_from)
-    cfg = TrainConfig(preset="small", lr=args.lr, batch=args.batch, loss=loss)
+    cfg = TrainConfig(preset="small", lr=args.lr, batch=args.batch, loss=loss,
+                      trainable=args.train_only)
     trainer = Trainer(cfg, device="cpu")
     if args.resume and (out / "last.pt").exists():
         load_checkpoint(out / "last.pt", trainer)
     elif args.init:
         load_checkpoint(Path(args.init), trainer)
-    if args.train_only == "refine":
-        for name, prm in trainer.net.named_parameters():
-            prm.requires_grad_(name.startswith("refinement."))
-        trainer.cfg.freeze_bn = True
     print(f"start at step {trainer.step_count}", flush=True)
 
     t0 = time.monotonic()

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from online.refine import Refinement
+from online.refine import GuideStage, Refinement
 from rig.errors import ConfigError
 
 # log σ is clamped softly to this range: σ ∈ [e^-6, e^6] covers any photometric residual on
@@ -61,8 +61,8 @@ class NetPreset:
     refine: channels of each edge-aware refinement stage (online/refine.py), coarsest first;
         () = none. Two stages bring the 1/4 maps to full resolution with sub-pixel detail.
     refine_dilations: the dilated residual blocks of every refinement stage.
-    guided: the refinement stages also take a sparse disparity hint (the multiscopic SGBM
-        proxy, online/refine.py); without one they run as unguided stages.
+    guided: a guided stage after the refinement takes a sparse disparity hint (the
+        multiscopic SGBM proxy, online/refine.py ``GuideStage``); without a hint it is skipped.
     """
 
     name: str
@@ -330,15 +330,16 @@ class MultiscopicNet(nn.Module):
         n_cost = p.max_disp if p.upsample == "cost" else p.max_disp // 4
         # the uncertainty head: one 3×3 conv over the (D-channel) cost slice stack
         self.uncertainty = nn.Conv2d(n_cost, 1, 3, padding=1)
-        self.refinement = (Refinement(p.refine, p.refine_dilations, LOG_SIGMA_LIMIT, p.guided)
+        self.refinement = (Refinement(p.refine, p.refine_dilations, LOG_SIGMA_LIMIT)
                            if p.refine else None)
+        self.guide_stage = (GuideStage(p.refine[-1], p.refine_dilations, LOG_SIGMA_LIMIT)
+                            if p.refine and p.guided else None)
         self._init_weights()
         if channels_last:
             for m in (self.conv3d, self.hourglasses, self.outputs):
                 m.to(memory_format=torch.channels_last_3d)
-        if self.refinement is not None:
-            for stage in self.refinement.stages:
-                stage.channels_last = channels_last
+        for stage in self._stages():
+            stage.channels_last = channels_last
 
     @property
     def divisor(self) -> int:
@@ -354,26 +355,30 @@ class MultiscopicNet(nn.Module):
         # start uncertain-neutral: log σ ≈ 0 everywhere
         nn.init.normal_(self.uncertainty.weight, std=1e-3)
         nn.init.zeros_(self.uncertainty.bias)
-        if self.refinement is not None:
-            # PyTorch's default (fan-in) init for the residual stacks, and zero heads, so that
-            # an untrained refinement passes the coarse maps through unchanged
-            for m in self.refinement.modules():
+        # PyTorch's default (fan-in) init for the residual stacks, and zero heads, so that an
+        # untrained refinement passes the coarse maps through unchanged
+        for stage in self._stages():
+            for m in stage.modules():
                 if isinstance(m, nn.Conv2d):
                     m.reset_parameters()
-            for stage in self.refinement.stages:
-                nn.init.zeros_(stage.head.weight)
-                nn.init.zeros_(stage.head.bias)
+            nn.init.zeros_(stage.head.weight)
+            nn.init.zeros_(stage.head.bias)
+
+    def _stages(self) -> list:
+        """The refinement stages and the guided stage (online/refine.py)."""
+        out = list(self.refinement.stages) if self.refinement is not None else []
+        return out + ([self.guide_stage] if self.guide_stage is not None else [])
 
     @property
     def guided(self) -> bool:
         """Whether the net takes a disparity hint (``forward``'s ``guide``)."""
-        return self.refinement is not None and self.preset.guided
+        return self.guide_stage is not None
 
     def forward(self, center: Tensor, right: Tensor,
                 guide: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """center, right: (B, 3, H, W) in [0, 1], H and W multiples of ``divisor``; guide:
-        (B, 2, H, W) hint disparity px and its validity in {0, 1} (guided presets; ignored
-        otherwise; None = no hint). Returns disparity (B, 1, H, W) in px (≥ 0, ≤ max_disp)
+        (B, 2, H, W) hint disparity px and its validity in {0, 1} for the guided stage
+        (guided presets; ignored otherwise; None = no hint, the stage is skipped). Returns disparity (B, 1, H, W) in px (≥ 0, ≤ max_disp)
         and log σ (B, 1, H, W)."""
         if center.ndim != 4 or center.shape[1] != 3 or center.shape != right.shape:
             raise ValueError(
@@ -406,11 +411,12 @@ class MultiscopicNet(nn.Module):
         with torch.autocast(device_type=out.device.type, enabled=False):
             disp, log_sigma = self._regress(out.float().contiguous(), h, w)
         if self.refinement is not None:
-            disp, log_sigma = self.refinement(disp, log_sigma, center, right,
-                                              guide if self.guided else None)
+            disp, log_sigma = self.refinement(disp, log_sigma, center, right)
             if disp.shape[-2:] != (h, w):  # one stage: 1/2 → full, bilinearly
                 disp = F.interpolate(disp * 2.0, (h, w), mode="bilinear", align_corners=False)
                 log_sigma = F.interpolate(log_sigma, (h, w), mode="bilinear", align_corners=False)
+        if guide is not None and self.guide_stage is not None:
+            disp, log_sigma = self.guide_stage(disp, log_sigma, center, right, guide)
         log_sigma = LOG_SIGMA_LIMIT * torch.tanh(log_sigma / LOG_SIGMA_LIMIT)
         return disp, log_sigma
 

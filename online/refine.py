@@ -12,7 +12,8 @@ residual from what a matcher can see at that scale:
            [ ... as above,  (G − D)·g / D_norm,  g ]
     output = D + ΔD (≥ 0),  s + Δs
 
-The guide (``guided`` stages) is a sparse disparity hint and its density: the multiscopic
+The guide (``guided`` stages: :class:`GuideStage`, after the others) is a sparse disparity
+hint and its density: the multiscopic
 SGBM proxy (online/proxy.py) — the pixels where the two side pairs' classical matches agree,
 or where one pair sees what the other cannot. The coarse cost volume smears depth edges over
 up to 16 px (its hourglasses run at 1/16 resolution) and the photometric loss cannot pull them
@@ -77,16 +78,6 @@ class RefineStage(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # Weights of an unguided stage (every checkpoint before the guide) load into a guided
-        # one with zero weights on the guide's channels: the stage computes what it did.
-        key = prefix + "stem.weight"
-        w = state_dict.get(key)
-        if self.guided and w is not None and w.shape[1] == self.IN_CHANNELS:
-            pad = w.new_zeros(w.shape[0], self.GUIDE_CHANNELS, *w.shape[2:])
-            state_dict[key] = torch.cat([w, pad], 1)
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
     def forward(self, disp: Tensor, log_sigma: Tensor, center: Tensor,
                 right: Tensor, guide: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """disp, log_sigma: (B, 1, h, w) at this level; center, right: (B, 3, h, w) images at
@@ -123,17 +114,6 @@ def upsample2(disp: Tensor, log_sigma: Tensor) -> tuple[Tensor, Tensor]:
     return up[:, :1], up[:, 1:]
 
 
-def pool_guide(guide: Tensor, k: int) -> Tensor:
-    """(B, 2, H, W) full-resolution guide [disparity px, valid 0/1] → (B, 2, H/k, W/k) at a
-    level pooled by ``k``: the mean of the valid hints (px of the level) and their density."""
-    if k == 1:
-        return guide
-    d, v = guide[:, :1], guide[:, 1:]
-    den = F.avg_pool2d(v, k)
-    num = F.avg_pool2d(d * v, k)
-    return torch.cat([num / den.clamp_min(1e-6) / k, den], 1)
-
-
 class Refinement(nn.Module):
     """Stages that double the resolution of (B, 1, h, w) coarse maps each: n stages give
     (B, 1, 2^n·h, 2^n·w), at most the images' (B, 3, H, W) size.
@@ -142,10 +122,9 @@ class Refinement(nn.Module):
     """
 
     def __init__(self, channels: tuple[int, ...], dilations: tuple[int, ...],
-                 log_sigma_limit: float, guided: bool = False):
+                 log_sigma_limit: float):
         super().__init__()
-        self.stages = nn.ModuleList(RefineStage(c, dilations, log_sigma_limit, guided)
-                                    for c in channels)
+        self.stages = nn.ModuleList(RefineStage(c, dilations, log_sigma_limit) for c in channels)
 
     @property
     def factor(self) -> int:
@@ -153,13 +132,29 @@ class Refinement(nn.Module):
         return 2 ** len(self.stages)
 
     def forward(self, disp: Tensor, log_sigma: Tensor, center: Tensor,
-                right: Tensor, guide: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """guide: (B, 2, H, W) at the images' resolution (see :func:`pool_guide`), or None."""
+                right: Tensor) -> tuple[Tensor, Tensor]:
         for stage in self.stages:
             disp, log_sigma = upsample2(disp, log_sigma)
             k = center.shape[-1] // disp.shape[-1]  # the level's pooling factor
             c = F.avg_pool2d(center, k) if k > 1 else center
             r = F.avg_pool2d(right, k) if k > 1 else right
-            g = pool_guide(guide, k) if guide is not None else None
-            disp, log_sigma = stage(disp, log_sigma, c, r, g)
+            disp, log_sigma = stage(disp, log_sigma, c, r)
         return disp, log_sigma
+
+
+class GuideStage(RefineStage):
+    """The guided stage (module docstring) at full resolution, after the refinement stages:
+    it takes the unguided net's maps and the hint and returns the guided maps. Without a hint
+    the net skips it, so its unguided output is the refinement's, bit for bit.
+
+    Weights written before the stage existed load with the stage as it was built (its head
+    zero): the guided output is then the hint where it is valid and the net's elsewhere."""
+
+    def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float):
+        super().__init__(ch, dilations, log_sigma_limit, guided=True)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        own = {prefix + k: v for k, v in self.state_dict().items()}
+        if not any(k in state_dict for k in own):  # an unguided checkpoint
+            state_dict.update({k: v.detach().clone() for k, v in own.items()})
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

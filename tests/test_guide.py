@@ -12,7 +12,7 @@ from torch import nn
 
 from online.guide import drop_guide, pair_guides, scene_guides
 from online.network import MultiscopicNet, get_preset, match_many
-from online.refine import RefineStage, pool_guide
+from online.refine import RefineStage
 from online.trainer import TrainConfig, Trainer
 from online.warp import sample_shifted
 
@@ -27,14 +27,6 @@ def test_pair_guides_scale_the_reference_proxy_into_each_pairs_units():
     assert torch.equal(g["right"][:, 1:].bool(), keep)
     assert g["left"][0, 0, 1, 2] == 6.0 and g["left"][1, 0, 1, 2] == 1.5
     assert (g["left"][:, :1][~keep] == 0).all()  # no value where there is no hint
-
-
-def test_pooled_guide_averages_only_the_valid_hints():
-    g = torch.zeros(1, 2, 2, 2)
-    g[0, 0, 0, 0], g[0, 1, 0, 0] = 8.0, 1.0  # one valid hint of 8 px in the 2×2 block
-    p = pool_guide(g, 2)
-    assert p[0, 0, 0, 0] == pytest.approx(4.0)  # 8 px at full resolution = 4 px at 1/2
-    assert p[0, 1, 0, 0] == pytest.approx(0.25)  # density
 
 
 def test_drop_guide_drops_whole_samples_and_tiles_and_nothing_else():
@@ -59,7 +51,7 @@ def test_unguided_weights_load_into_the_guided_net_and_predict_the_same_without_
     for st in old.refinement.stages:  # trained-looking heads, not the zero init
         nn.init.normal_(st.head.weight, std=0.05)
     new = MultiscopicNet(p).eval()
-    new.load_state_dict(old.state_dict())
+    new.load_state_dict(old.state_dict())  # no guide_stage.* keys in it: the stage as built
     c, r = torch.rand(1, 3, 32, 64), torch.rand(1, 3, 32, 64)
     no_hint = torch.zeros(1, 2, 32, 64)
     with torch.no_grad():
@@ -190,3 +182,35 @@ def test_scene_guides_of_a_textured_pair_are_the_true_disparity():
         valid = g[v][0, 1] > 0
         assert valid.float().mean() > 0.5
         assert (g[v][0, 0][valid] - d).abs().mean() < 0.25
+
+
+def test_an_unguided_checkpoint_gives_a_guided_output_of_hint_where_valid_else_the_net():
+    torch.manual_seed(0)
+    p = get_preset("small")
+    old = MultiscopicNet(p.__class__(**{**p.__dict__, "guided": False})).eval()
+    new = MultiscopicNet(p).eval()
+    new.load_state_dict(old.state_dict())
+    c, r = torch.rand(1, 3, 32, 64), torch.rand(1, 3, 32, 64)
+    valid = torch.zeros(1, 1, 32, 64)
+    valid[..., :, :20] = 1.0
+    hint = torch.cat([torch.full((1, 1, 32, 64), 9.0) * valid, valid], 1)
+    with torch.no_grad():
+        d_net, _ = new(c, r)
+        d, _ = new(c, r, hint)
+    assert (d[..., :20] == 9.0).all()
+    torch.testing.assert_close(d[..., 20:], d_net[..., 20:])
+
+
+def test_guide_only_training_moves_the_guided_stage_alone():
+    torch.manual_seed(0)
+    t = Trainer(TrainConfig(preset="small", max_disp=16, batch=1, crop=(32, 64),
+                            trainable="guide"), device="cpu")
+    before = {k: v.clone() for k, v in t.net.state_dict().items()}
+    c = torch.rand(1, 3, 32, 64)
+    batch = {"images": {"center": c, "right": c.roll(2, -1)}, "scales": {"right": torch.ones(1)},
+             "proxy": torch.full((1, 1, 32, 64), 2.0),
+             "proxy_keep": torch.rand(1, 1, 32, 64) > 0.3}
+    for _ in range(3):
+        t.step(batch)
+    changed = {k for k, v in t.net.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("guide_stage.") for k in changed), sorted(changed)[:4]

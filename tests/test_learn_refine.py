@@ -73,3 +73,27 @@ def test_small_preset_predicts_full_resolution_maps_with_refinement():
         d, s = net(c, c)
     assert d.shape == s.shape == (1, 1, 64, 128)
     assert (d >= 0).all() and (s.abs() <= 6.0).all()
+
+
+def test_refine_only_training_leaves_the_coarse_part_and_its_statistics_alone():
+    import pytest
+
+    from online.trainer import TrainConfig, Trainer
+    from rig.errors import ConfigError
+
+    torch.manual_seed(0)
+    t = Trainer(TrainConfig(preset="small", max_disp=16, batch=1, crop=(32, 64),
+                            trainable="refine"), device="cpu")
+    before = {k: v.clone() for k, v in t.net.state_dict().items()}
+    c = _texture(32, 64)
+    r = sample_shifted(c, torch.full((1, 1, 32, 64), 2.0))
+    for _ in range(3):
+        assert t.step({"images": {"center": c, "right": r},
+                       "scales": {"right": torch.ones(1)}})["skipped"] == 0.0
+    after = t.net.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("refinement.") for k in changed), sorted(changed)[:5]
+    # BatchNorm running statistics are buffers, not parameters: they must not move either
+    assert not any("running_mean" in k for k in changed)
+    with pytest.raises(ConfigError, match="no such stages"):
+        Trainer(TrainConfig(preset="paper", trainable="refine"), device="cpu")
