@@ -62,10 +62,11 @@ class RefineStage(nn.Module):
     GUIDE_CHANNELS = 2
 
     def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
-                 guided: bool = False):
+                 guided: bool = False, anchor_sigma: float = 0.0):
         super().__init__()
         self.limit = log_sigma_limit
         self.guided = guided
+        self.anchor_sigma = anchor_sigma
         # channels_last (NHWC) activations: oneDNN's convolutions on CPU take NCHW input by
         # reordering it on every call; at full resolution those copies were a fifth of the
         # stage's time. Measured on a 256×512 three-view training step (bf16, one thread):
@@ -92,6 +93,10 @@ class RefineStage(nn.Module):
             # its holes and to undo its rare wrong matches from the photometric error
             valid = guide[:, 1:]
             moved = (guide[:, :1] - disp) * valid
+            if self.anchor_sigma > 0:
+                # in the hint's holes, the net's map re-anchored to the hints around them
+                disp = disp + (1.0 - valid) * anchor_offset(moved, valid, self.anchor_sigma)
+                moved = (guide[:, :1] - disp) * valid
             disp = disp + moved
         warped = sample_shifted(right, -disp)
         parts = [disp / DISP_NORM, log_sigma / self.limit, center * 2.0 - 1.0,
@@ -103,6 +108,29 @@ class RefineStage(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         res = self.head(self.blocks(F.leaky_relu(self.stem(x), 0.2))).contiguous()
         return F.relu(disp + res[:, :1]), log_sigma + res[:, 1:]
+
+
+def gaussian_blur(x: Tensor, sigma: float) -> Tensor:
+    """(B, 1, H, W) blurred by a separable Gaussian of ``sigma`` px (±3σ), zero outside."""
+    r = max(1, int(3.0 * sigma + 0.5))
+    t = torch.arange(-r, r + 1, dtype=x.dtype, device=x.device)
+    k = torch.exp(-0.5 * (t / sigma) ** 2)
+    k = k / k.sum()
+    x = F.conv2d(x, k.view(1, 1, 1, -1), padding=(0, r))
+    return F.conv2d(x, k.view(1, 1, -1, 1), padding=(r, 0))
+
+
+def anchor_offset(moved: Tensor, valid: Tensor, sigma: float, min_density: float = 0.02) -> Tensor:
+    """The hints' local correction of the net, spread into their holes: the normalised
+    convolution Gσ * ((G − D)·g) / Gσ * g (B, 1, H, W) px, 0 where fewer than
+    ``min_density`` hints are near. The net's map keeps its shape in a hole (the proxy has no
+    value there: a textureless wall, an occlusion), and takes the proxy's level around it.
+    Measured on the Middlebury triplets with the step-5400 weights, the proxy where kept and
+    the net elsewhere: Bad-2 1.85 % → 1.47 % at σ 4–8 px (SGBM 1.55 %); ideal sim 1.44 →
+    1.5 %; hard sim 40.8 → 40.4 %."""
+    num = gaussian_blur(moved, sigma)
+    den = gaussian_blur(valid, sigma)
+    return torch.where(den > min_density, num / den.clamp_min(1e-6), torch.zeros_like(num))
 
 
 def upsample2(disp: Tensor, log_sigma: Tensor) -> tuple[Tensor, Tensor]:
@@ -147,11 +175,14 @@ class GuideStage(RefineStage):
     it takes the unguided net's maps and the hint and returns the guided maps. Without a hint
     the net skips it, so its unguided output is the refinement's, bit for bit.
 
-    Weights written before the stage existed load with the stage as it was built (its head
-    zero): the guided output is then the hint where it is valid and the net's elsewhere."""
+    In the hint's holes the net's map is first re-anchored to the hints around them
+    (:func:`anchor_offset`, σ = ``anchor_sigma`` px). Weights written before the stage existed
+    load with the stage as it was built (its head zero): the guided output is then the hint
+    where it is valid and the re-anchored net elsewhere."""
 
-    def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float):
-        super().__init__(ch, dilations, log_sigma_limit, guided=True)
+    def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
+                 anchor_sigma: float = 6.0):
+        super().__init__(ch, dilations, log_sigma_limit, guided=True, anchor_sigma=anchor_sigma)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         own = {prefix + k: v for k, v in self.state_dict().items()}

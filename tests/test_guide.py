@@ -12,7 +12,7 @@ from torch import nn
 
 from online.guide import drop_guide, pair_guides, scene_guides
 from online.network import MultiscopicNet, get_preset, match_many
-from online.refine import RefineStage
+from online.refine import RefineStage, anchor_offset
 from online.trainer import TrainConfig, Trainer
 from online.warp import sample_shifted
 
@@ -197,8 +197,10 @@ def test_an_unguided_checkpoint_gives_a_guided_output_of_hint_where_valid_else_t
     with torch.no_grad():
         d_net, _ = new(c, r)
         d, _ = new(c, r, hint)
+        off = anchor_offset((hint[:, :1] - d_net) * valid, valid, new.guide_stage.anchor_sigma)
+        want = (d_net + off).clamp_min(0)  # the stage's output is a disparity ≥ 0
     assert (d[..., :20] == 9.0).all()
-    torch.testing.assert_close(d[..., 20:], d_net[..., 20:])
+    torch.testing.assert_close(d[..., 20:], want[..., 20:])
 
 
 def test_guide_only_training_moves_the_guided_stage_alone():
@@ -214,3 +216,16 @@ def test_guide_only_training_moves_the_guided_stage_alone():
         t.step(batch)
     changed = {k for k, v in t.net.state_dict().items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith("guide_stage.") for k in changed), sorted(changed)[:4]
+
+
+def test_anchor_offset_carries_the_hints_correction_into_a_hole_and_no_further():
+    # the net is 1.5 px low everywhere; hints around a hole say so: inside the hole the
+    # offset is the same 1.5 px, and far from any hint it is 0 (nothing to anchor to)
+    h, w = 40, 200
+    valid = torch.zeros(1, 1, h, w)
+    valid[..., :, :60] = 1.0
+    valid[..., 15:25, 25:35] = 0.0  # a hole inside the hinted area
+    moved = 1.5 * valid
+    off = anchor_offset(moved, valid, 4.0)
+    assert torch.allclose(off[..., 15:25, 25:35], torch.tensor(1.5), atol=1e-4)
+    assert (off[..., 150:] == 0).all()

@@ -145,3 +145,21 @@ def test_train_under_torchrun_uses_ddp_and_writes_one_checkpoint(scenes, tmp_pat
     assert "batch 2×2" in res.stdout  # per-rank batch × world size
     assert res.stdout.count("saved ") == 1  # rank 0 only
     assert ckpt_mod.read_checkpoint(out / "last.pt")["trainer"]["step"] == 3
+
+
+def test_infer_with_the_shipped_weights_is_guided_and_beats_its_unguided_self(tmp_path, capsys):
+    # the default weights take the views' multiscopic proxy as a hint (online/guide.py); on a
+    # fresh sim scene that must bring the disparity closer to the truth than --no-guide
+    mv = sim.SimRig(sim.SimConfig(width=320, height=240, focal_px=280.0, seed=4242)).render()
+    paths = {}
+    for v in ("center", "right", "left"):
+        paths[v] = tmp_path / f"{v}.png"
+        cv2.imwrite(str(paths[v]), cv2.cvtColor(mv.images[v], cv2.COLOR_RGB2BGR))
+    gt = np.nan_to_num(mv.gt_disparity.astype(np.float32))
+    epe = {}
+    for label, extra in (("guided", []), ("unguided", ["--no-guide"])):
+        out = tmp_path / label
+        assert main(["infer", str(paths["center"]), str(paths["right"]), str(paths["left"]),
+                     "-o", str(out), "--threads", "1", *extra]) == 0
+        epe[label] = disparity_metrics(np.load(out / "disparity.npy"), gt)["epe"]
+    assert epe["guided"] < 0.9 * epe["unguided"], epe
