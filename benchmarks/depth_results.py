@@ -29,7 +29,7 @@ from capture.multiview import Multiview
 from online.adapt import AdaptConfig, ProxiedScene, adapt
 from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 from online.fusion import fuse_sides
-from online.guide import pair_guides
+from online.guide import GUIDE_PROXY, pair_guides
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
 from online.regions import REGIONS, metrics_by_region, region_masks
@@ -113,8 +113,8 @@ def net_predict_sides(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None =
 
 
 def proxy_fused_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene) -> np.ndarray:
-    """No learning in the fusion: the proxy where it is kept, the unguided net elsewhere (the
-    baseline the guided refinement must beat)."""
+    """No learning in the fusion: the hint where it is kept, the unguided net elsewhere (the
+    baseline the guided stage must beat)."""
     return np.where(ps.keep, ps.proxy, net_predict(trainer, mv))
 
 
@@ -150,10 +150,12 @@ def trainer_from(weights: Path, w_proxy: float, lr: float) -> Trainer:
     return t
 
 
-def proxied(scenes: list[Multiview]) -> list[ProxiedScene]:
-    """The scenes with their proxy, ground truth removed (adaptation never sees it)."""
+def proxied(scenes: list[Multiview], cfg: ProxyConfig | None = None) -> list[ProxiedScene]:
+    """The scenes with their proxy (the label configuration unless ``cfg``), ground truth
+    removed (adaptation never sees it)."""
+    cfg = replace(cfg or ProxyConfig(), max_disp=MAX_DISP)
     return [ProxiedScene.from_multiview(replace(mv, gt_disparity=None, occlusion={}),
-                                        str(mv.extra.get("scene")), ProxyConfig(max_disp=MAX_DISP))
+                                        str(mv.extra.get("scene")), cfg)
             for mv in scenes]
 
 
@@ -173,7 +175,10 @@ def evaluate(name: str, scenes: list[Multiview], weights: Path, adapt_cfg: Adapt
     res["default_sides"] = score_set(lambda mv: net_predict_sides(base, mv), scenes)
     ps = proxied(scenes)
     res["proxy"] = proxy_quality(scenes, ps)
-    by = {id(mv): p for mv, p in zip(scenes, ps, strict=True)}
+    # the hints: the proxy in its denser guide configuration (online/guide.py GUIDE_PROXY)
+    hints = proxied(scenes, GUIDE_PROXY)
+    res["hint"] = proxy_quality(scenes, hints)
+    by = {id(mv): p for mv, p in zip(scenes, hints, strict=True)}
     res["proxy_fused"] = score_set(lambda mv: proxy_fused_predict(base, mv, by[id(mv)]), scenes)
     if base.guided:
         res["guided"] = score_set(lambda mv: net_predict(base, mv, by[id(mv)]), scenes)
@@ -248,12 +253,14 @@ def table_scenes(r: dict) -> str:
 
 
 def table_proxy(results: list[dict]) -> str:
-    lines = ["| set | proxy density | proxy EPE px | proxy Bad-1 |", "| --- | --- | --- | --- |"]
+    """The proxy as training labels and as the guided stage's hint: density and accuracy."""
+    lines = ["| set | use | density | EPE px | Bad-1 |", "| --- | --- | --- | --- | --- |"]
     for r in results:
-        if "proxy" in r:
-            p = r["proxy"]
-            lines.append(f"| {r['set']} | {p['density'] * 100:.1f} % | {_f(p.get('epe', np.nan))} "
-                         f"| {_f(p.get('bad1', np.nan), True)} |")
+        for key, use in (("proxy", "labels"), ("hint", "hint (guide)")):
+            if key in r:
+                p = r[key]
+                lines.append(f"| {r['set']} | {use} | {p['density'] * 100:.1f} % | "
+                             f"{_f(p.get('epe', np.nan))} | {_f(p.get('bad1', np.nan), True)} |")
     return "\n".join(lines)
 
 

@@ -161,18 +161,20 @@ def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
     )
 
 
-def predict_reference(trainer, batch: Batch, device=None) -> tuple[np.ndarray, np.ndarray]:
-    """Center disparity (B, H, W) px in reference-baseline units and log σ (B, H, W); a
-    batch with the proxy guides a guided net."""
+def predict_reference(trainer, batch: Batch, device=None,
+                      guide: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Center disparity (B, H, W) px in reference-baseline units and log σ (B, H, W).
+    guide: a guided trainer takes each set's multiscopic proxy as its hint (online/guide.py:
+    two SGBM runs per set; the evaluations do, the live view does not)."""
     import torch
-
-    from online.guide import pair_guides
 
     t = to_tensors(batch, device)
     guides = None
-    if "proxy" in t:  # the slot's proxy: a guided net takes it as its hint (online/refine.py)
-        sides = [v for v in t["images"] if v != "center"]
-        guides = pair_guides(t["proxy"].float(), t["proxy_keep"].bool(), t["scales"], sides)
+    if guide and getattr(trainer, "guided", False):
+        from online.guide import batch_guides
+
+        guides = {v: g.to(device) for v, g in batch_guides(
+            batch.images, {v: s for v, s in batch.scales.items() if v != "center"}).items()}
     with torch.no_grad():
         out = trainer.predict(t["images"]) if guides is None else trainer.predict(t["images"], guides)
     ref = reference_view(list(out))
@@ -473,7 +475,8 @@ class FinetuneLoop:
             if interruptible and self._stop.is_set():
                 return None
             with self._lock:
-                pred, _ = predict_reference(self.trainer, batch.select([i]), self.device)
+                pred, _ = predict_reference(self.trainer, batch.select([i]), self.device,
+                                            guide=True)
             preds.append(pred)
         return score(np.concatenate(preds), batch) if preds else None
 

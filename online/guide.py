@@ -43,13 +43,34 @@ def drop_guide(keep: Tensor, p_all: float, p_block: float, block: int,
     return keep & whole.to(dev) & tiles.to(dev)
 
 
+# The proxy as a hint is denser than the proxy as a label: every pixel that passes the two
+# pairs' cross-check (or one pair's left–right check, one-sided), without the texture filter
+# and the erosion that keep training labels clean. A wrong hint costs one pixel (the guided
+# stage re-anchors around it); a missing one leaves the net's own estimate, which is where the
+# error is. Measured with the step-5400 weights (guided stage as built), label → hint config:
+# Middlebury Bad-2 1.48 → 1.06 % (SGBM 1.55 %), ideal sim 1.53 → 0.94 % (2.24 %), hard sim
+# 40.5 → 23.9 % (30.0 %).
+GUIDE_PROXY = ProxyConfig(min_texture_std=0.0, erode=0)
+
+
 def scene_guides(images: dict[str, np.ndarray], scales: dict[str, float],
-                 cfg: ProxyConfig | None = None) -> dict[str, Tensor]:
+                 cfg: ProxyConfig = GUIDE_PROXY) -> dict[str, Tensor]:
     """Inference: the proxy of one set of views (H, W, 3) uint8 (left/center/right; scales
     s_k) as each side pair's (1, 2, H, W) guide. Costs two SGBM runs (one with one side)."""
-    proxy, keep = multiscopic_proxy(images, scales, cfg or ProxyConfig())
+    proxy, keep = multiscopic_proxy(images, scales, cfg)
     p = torch.from_numpy(proxy)[None, None]
     k = torch.from_numpy(keep)[None, None]
     sides = [v for v in images if v != "center"]
     return pair_guides(p, k, {v: torch.tensor([float(scales.get(v, 1.0))]) for v in sides},
                        sides)
+
+
+def batch_guides(images: dict[str, np.ndarray], scales: dict[str, np.ndarray],
+                 cfg: ProxyConfig = GUIDE_PROXY) -> dict[str, Tensor]:
+    """:func:`scene_guides` of a batch: images view → (B, H, W, 3) uint8, scales view → (B,);
+    returns view → (B, 2, H, W)."""
+    n = next(iter(images.values())).shape[0]
+    per = [scene_guides({v: a[b] for v, a in images.items()},
+                        {v: float(np.asarray(s)[b]) for v, s in scales.items()}, cfg)
+           for b in range(n)]
+    return {v: torch.cat([g[v] for g in per], 0) for v in per[0]}

@@ -149,10 +149,10 @@ def test_a_stop_during_the_start_evaluation_waits_for_one_scene_only(tmp_path, b
     scored = []
     real = finetune.predict_reference
 
-    def predict_then_stop(tr, batch, device=None):
+    def predict_then_stop(tr, batch, device=None, guide=False):
         scored.append(batch.size)
         loop._stop.set()  # SIGTERM arrives while the first scene is being scored
-        return real(tr, batch, device)
+        return real(tr, batch, device, guide)
 
     monkeypatch.setattr(finetune, "predict_reference", predict_then_stop)
     loop.start()
