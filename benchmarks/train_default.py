@@ -21,6 +21,7 @@ import argparse
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ import torch
 from benchmarks.common import shared_data_dir
 from online.adapt import ProxiedScene, sample_batch
 from online.checkpoint import load_checkpoint, save_checkpoint
-from online.guide import pair_guides
+from online.guide import GUIDE_PROXY, pair_guides
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
@@ -39,7 +40,8 @@ from online.trainer import TrainConfig, Trainer
 def scene_from_multiview(mv, name: str, max_disp: int = 64) -> ProxiedScene:
     """The scene with its proxy; GT (validation prints only) and the proxy's accuracy in
     ``extra``."""
-    s = ProxiedScene.from_multiview(mv, name, ProxyConfig(max_disp=max_disp))
+    s = ProxiedScene.from_multiview(mv, name, ProxyConfig(max_disp=max_disp),
+                                    replace(GUIDE_PROXY, max_disp=max_disp))
     gt = mv.gt_disparity.astype(np.float32) if mv.gt_disparity is not None else None
     s.extra = {"gt": gt, "stats": proxy_stats(s.proxy, s.keep, gt)}
     return s
@@ -91,8 +93,9 @@ def validate(trainer: Trainer, scenes: list[ProxiedScene]) -> dict[str, float]:
              for v in ("center", "right")}
         runs = {"": None}
         if trainer.guided:
-            runs["g_"] = pair_guides(torch.from_numpy(s.proxy)[None, None],
-                                     torch.from_numpy(s.keep)[None, None],
+            hint, keep = (s.hint, s.hint_keep) if s.hint is not None else (s.proxy, s.keep)
+            runs["g_"] = pair_guides(torch.from_numpy(hint)[None, None],
+                                     torch.from_numpy(keep)[None, None],
                                      {"right": torch.tensor([float(s.scales["right"])])},
                                      ["right"])
         for tag, guides in runs.items():

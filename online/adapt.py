@@ -32,7 +32,9 @@ log = logging.getLogger("rigd.online.adapt")
 @dataclass
 class ProxiedScene:
     """One scene's side-by-side views (H, W, 3) uint8, scales s_k, proxy (H, W) reference px
-    with its keep mask (H, W) bool, and a name for messages."""
+    with its keep mask (H, W) bool, a name for messages, and optionally the guided stage's hint
+    (the proxy in its denser guide configuration, online/guide.py; None: the proxy is the
+    hint)."""
 
     name: str
     images: dict[str, np.ndarray]
@@ -40,14 +42,18 @@ class ProxiedScene:
     proxy: np.ndarray
     keep: np.ndarray
     extra: dict = field(default_factory=dict)
+    hint: np.ndarray | None = None
+    hint_keep: np.ndarray | None = None
 
     @classmethod
-    def from_multiview(cls, mv: Multiview, name: str, cfg: ProxyConfig | None = None):
+    def from_multiview(cls, mv: Multiview, name: str, cfg: ProxyConfig | None = None,
+                       hint_cfg: ProxyConfig | None = None):
         views = [v for v in ("left", "center", "right") if v in mv.images]
         images = {v: np.ascontiguousarray(mv.images[v]) for v in views}
         scales = {v: (float(mv.scale(v)) if v != "center" else 1.0) for v in views}
         proxy, keep = multiview_proxy(mv, cfg)
-        return cls(name, images, scales, proxy, keep)
+        hint, hint_keep = multiview_proxy(mv, hint_cfg) if hint_cfg is not None else (None, None)
+        return cls(name, images, scales, proxy, keep, hint=hint, hint_keep=hint_keep)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -61,10 +67,12 @@ def _tensor(img: np.ndarray) -> torch.Tensor:
 def sample_batch(scenes: list[ProxiedScene], batch: int, crop: tuple[int, int],
                  rng: np.random.Generator, mirror: bool = True) -> dict:
     """A trainer batch of ``batch`` random crops (H, W) = ``crop`` (clipped to each scene's
-    size; all scenes of one batch must then agree) with "proxy" and "proxy_keep"."""
+    size; all scenes of one batch must then agree) with "proxy" and "proxy_keep" (and "hint",
+    "hint_keep" when every scene has a hint)."""
     views = [v for v in ("left", "center", "right") if v in scenes[0].images]
     imgs: dict[str, list] = {v: [] for v in views}
-    proxies, keeps = [], []
+    proxies, keeps, hints, hint_keeps = [], [], [], []
+    with_hint = all(s.hint is not None for s in scenes)
     scales: dict[str, list] = {v: [] for v in views if v != "center"}
     for _ in range(batch):
         s = scenes[int(rng.integers(len(scenes)))]
@@ -74,22 +82,30 @@ def sample_batch(scenes: list[ProxiedScene], batch: int, crop: tuple[int, int],
         win = (slice(y, y + ch), slice(x, x + cw))
         vs = {v: s.images[v][win] for v in views}
         p, k, sc = s.proxy[win], s.keep[win], dict(s.scales)
+        hk = (s.hint[win], s.hint_keep[win]) if with_hint else None
         if mirror and "left" in vs and "right" in vs and rng.random() < 0.5:
             vs = {"left": vs["right"][:, ::-1], "center": vs["center"][:, ::-1],
                   "right": vs["left"][:, ::-1]}
             p, k = p[:, ::-1], k[:, ::-1]
+            hk = (hk[0][:, ::-1], hk[1][:, ::-1]) if hk else None
             sc["left"], sc["right"] = s.scales["right"], s.scales["left"]
+        if hk:
+            hints.append(torch.from_numpy(np.ascontiguousarray(hk[0]))[None])
+            hint_keeps.append(torch.from_numpy(np.ascontiguousarray(hk[1]))[None])
         for v in views:
             imgs[v].append(_tensor(vs[v]))
         for v in scales:
             scales[v].append(sc[v])
         proxies.append(torch.from_numpy(np.ascontiguousarray(p))[None])
         keeps.append(torch.from_numpy(np.ascontiguousarray(k))[None])
-    return {
+    out = {
         "images": {v: torch.stack(t).float().div_(255.0).contiguous() for v, t in imgs.items()},
         "scales": {v: torch.tensor(t, dtype=torch.float32) for v, t in scales.items()},
         "proxy": torch.stack(proxies), "proxy_keep": torch.stack(keeps),
     }
+    if with_hint:
+        out["hint"], out["hint_keep"] = torch.stack(hints), torch.stack(hint_keeps)
+    return out
 
 
 @torch.no_grad()

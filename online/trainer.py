@@ -183,10 +183,11 @@ class Trainer:
 
     def _guides(self, batch: dict, scales: dict[str, Tensor], views) -> dict[str, Tensor] | None:
         """The batch's proxy as each pair's hint (dropped out in training mode), or None."""
-        if not self.guided or "proxy" not in batch:
+        key = "hint" if "hint" in batch else "proxy"  # a batch's own hint, else its labels
+        if not self.guided or key not in batch:
             return None
-        proxy = batch["proxy"].to(self.device).float()
-        keep = batch["proxy_keep"].to(self.device).bool()
+        proxy = batch[key].to(self.device).float()
+        keep = batch[key + "_keep"].to(self.device).bool()
         if self.net.training:
             keep = drop_guide(keep, self.cfg.guide_drop_all, self.cfg.guide_drop_block,
                               self.cfg.guide_block)

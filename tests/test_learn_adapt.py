@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -69,3 +71,17 @@ def test_adaptation_that_hurts_is_rolled_back():
     for k, v in tr.net.state_dict().items():
         assert torch.equal(v, good[k]), k
     assert "rolled back" in rep.line()
+
+
+def test_batches_carry_the_hint_cropped_and_mirrored_with_the_proxy():
+    from online.guide import GUIDE_PROXY
+
+    rig = SimRig(SimConfig(width=128, height=64, focal_px=112.0, seed=5, supersample=1))
+    s = ProxiedScene.from_multiview(rig.capture(), "s", ProxyConfig(max_disp=16),
+                                    replace(GUIDE_PROXY, max_disp=16))
+    assert s.hint_keep.mean() > s.keep.mean()  # the hint is the denser configuration
+    s.hint, s.hint_keep = s.proxy + 100.0, s.keep.copy()  # tagged: hint = proxy + 100 px
+    b = sample_batch([s], 8, (32, 64), np.random.default_rng(0))
+    assert torch.equal(b["hint_keep"], b["proxy_keep"])
+    assert torch.allclose(b["hint"], b["proxy"] + 100.0)  # same window, same mirroring
+    assert "hint" not in sample_batch(_scenes(1), 2, (32, 64), np.random.default_rng(0))
