@@ -147,7 +147,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     loss = LossConfig(w_proxy=args.w_proxy, full_res_from_step=args.full_res_from)
     cfg = TrainConfig(preset="small", lr=args.lr, batch=args.batch, loss=loss,
-                      trainable=args.train_only)
+                      trainable=args.train_only, guide_train=args.train_only != "all")
     trainer = Trainer(cfg, device="cpu")
     if args.resume and (out / "last.pt").exists():
         load_checkpoint(out / "last.pt", trainer)

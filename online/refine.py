@@ -12,15 +12,16 @@ residual from what a matcher can see at that scale:
            [ ... as above,  (G − D)·g / D_norm,  g ]
     output = D + ΔD (≥ 0),  s + Δs
 
-The guide (``guided`` stages: :class:`GuideStage`, after the others) is a sparse disparity
-hint and its density: the multiscopic
-SGBM proxy (online/proxy.py) — the pixels where the two side pairs' classical matches agree,
-or where one pair sees what the other cannot. The coarse cost volume smears depth edges over
-up to 16 px (its hourglasses run at 1/16 resolution) and the photometric loss cannot pull them
-back where the background is hidden; the proxy has them to a pixel. Fed to the stage it is a
-cue, not a replacement: training drops it in random blocks and whole batches (online/trainer.py),
-so the stage learns to follow it where it is, to carry its edges into the holes, and to do
-without it (a guide of zeros is "no hint", and the stage then works as an unguided one).
+The guide (the guided stage, :class:`GuideStage`, after the others at full resolution) is a
+sparse disparity hint and its density: the multiscopic SGBM proxy (online/proxy.py,
+online/guide.py) — the pixels where the two side pairs' classical matches agree, or where one
+pair sees what the other cannot. The coarse cost volume smears depth edges over up to 16 px
+(its hourglasses run at 1/16 resolution) and the photometric loss cannot pull them back where
+the background is hidden; the proxy has them to a pixel. The hint takes the estimate's place
+where it is valid; in its holes the estimate is re-anchored to the hints around them
+(:func:`anchor_offset`); the stage's residual then works on the seams and on wrong hints,
+which it can see in the photometric error. Training drops the hint in random tiles
+(online/trainer.py) so that the stage learns to fill holes.
 
 A dilated residual conv stack (receptive field ≈ 2·Σ dilations + 3 px) sees the image edges
 (where D may jump) and the local photometric error of the current D (which says which way to

@@ -46,16 +46,20 @@ class TrainConfig:
     # small batch of one scene at a time; letting BN re-estimate its statistics from that
     # drove a well-trained net from 1.2 px to 10 px EPE within 30 steps (sim and Middlebury).
     freeze_bn: bool = False
-    # The guided stage (online/refine.py, online/guide.py): where a batch carries the proxy,
-    # a guided net also takes it as a hint, dropped per sample (guide_drop_all) and per
-    # guide_block-px tile (guide_drop_block) in training steps so that the stage learns to
-    # fill holes. False = never pass a hint.
+    # The guided stage (online/refine.py, online/guide.py): ``predict`` passes a given hint
+    # to a guided net; with guide_train, training steps pass the batch's hint (or its proxy),
+    # dropped per sample (guide_drop_all) and per guide_block-px tile (guide_drop_block) so
+    # that the stage learns to fill holes. guide False = never pass a hint.
     # What the steps update: "all" weights; the "refine" stages and the guided stage alone
     # (the coarse part frozen, its BatchNorm on its running statistics: no backward through
     # the 3D convs, a 256×512 three-view step 1.26 → 0.89 s CPU on one thread); or the
     # "guide" stage alone (the unguided net stays as it is, bit for bit).
     trainable: str = "all"
     guide: bool = True
+    # Pass the hint in training steps too (the guided stage then trains). Off by default: four
+    # runs of the stage alone left the guided validation flat (online/weights/README.md),
+    # and the stage's forward and backward cost a tenth of a step (bench_network).
+    guide_train: bool = False
     guide_drop_all: float = 0.1
     guide_drop_block: float = 0.5
     guide_block: int = 32
@@ -184,7 +188,7 @@ class Trainer:
     def _guides(self, batch: dict, scales: dict[str, Tensor], views) -> dict[str, Tensor] | None:
         """The batch's proxy as each pair's hint (dropped out in training mode), or None."""
         key = "hint" if "hint" in batch else "proxy"  # a batch's own hint, else its labels
-        if not self.guided or key not in batch:
+        if not self.guided or not self.cfg.guide_train or key not in batch:
             return None
         proxy = batch[key].to(self.device).float()
         keep = batch[key + "_keep"].to(self.device).bool()

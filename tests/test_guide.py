@@ -206,7 +206,7 @@ def test_an_unguided_checkpoint_gives_a_guided_output_of_hint_where_valid_else_t
 def test_guide_only_training_moves_the_guided_stage_alone():
     torch.manual_seed(0)
     t = Trainer(TrainConfig(preset="small", max_disp=16, batch=1, crop=(32, 64),
-                            trainable="guide"), device="cpu")
+                            trainable="guide", guide_train=True), device="cpu")
     before = {k: v.clone() for k, v in t.net.state_dict().items()}
     c = torch.rand(1, 3, 32, 64)
     batch = {"images": {"center": c, "right": c.roll(2, -1)}, "scales": {"right": torch.ones(1)},
@@ -229,3 +229,21 @@ def test_anchor_offset_carries_the_hints_correction_into_a_hole_and_no_further()
     off = anchor_offset(moved, valid, 4.0)
     assert torch.allclose(off[..., 15:25, 25:35], torch.tensor(1.5), atol=1e-4)
     assert (off[..., 150:] == 0).all()
+
+
+def test_training_steps_pass_no_hint_unless_guide_train():
+    calls = []
+
+    class Spy(Trainer):
+        def _outputs(self, images, views, guides=None):
+            calls.append(guides is not None)
+            return super()._outputs(images, views, guides)
+
+    c = torch.rand(1, 3, 32, 64)
+    batch = {"images": {"center": c, "right": c}, "scales": {"right": torch.ones(1)},
+             "proxy": torch.full((1, 1, 32, 64), 2.0),
+             "proxy_keep": torch.ones(1, 1, 32, 64, dtype=torch.bool)}
+    for flag in (False, True):
+        Spy(TrainConfig(preset="small", max_disp=16, batch=1, crop=(32, 64), guide_train=flag),
+            device="cpu").step(batch)
+    assert calls == [False, True]
