@@ -279,6 +279,21 @@ class Trainer:
         self.net.eval()
         return float(self._loss_terms(batch)["total"])
 
+    def _fit_optimizer_state(self, opt: dict) -> dict:
+        """Adam's saved state for a net that has grown since it was written: the guided stage
+        (registered last, so its parameters come last) joins with no moments. Adam matches
+        parameters by position, so a saved group with more parameters than ours cannot be
+        mapped: its state is left out (the moments restart) rather than misassigned."""
+        ids = [i for g in opt["param_groups"] for i in g["params"]]
+        nxt = max(ids, default=-1) + 1
+        for saved, ours in zip(opt["param_groups"], self.optimizer.param_groups, strict=False):
+            extra = len(ours["params"]) - len(saved["params"])
+            if extra < 0:
+                return self.optimizer.state_dict() | {"state": {}}
+            saved["params"] = list(saved["params"]) + list(range(nxt, nxt + extra))
+            nxt += extra
+        return opt
+
     def state_dict(self) -> dict:
         sd = {
             "model": self.net.state_dict(),
@@ -295,7 +310,7 @@ class Trainer:
         if "optimizer" in sd:
             # deep copy: Optimizer.load_state_dict keeps same-device tensors as they are, so
             # two live trainers would otherwise share (and doubly update) Adam's moments
-            self.optimizer.load_state_dict(copy.deepcopy(sd["optimizer"]))
+            self.optimizer.load_state_dict(self._fit_optimizer_state(copy.deepcopy(sd["optimizer"])))
             # Adam's saved param groups carry the lr/betas of the run that wrote them; this run's
             # config wins (fine-tuning a checkpoint at its training lr tripled the error).
             for group in self.optimizer.param_groups:

@@ -247,3 +247,28 @@ def test_training_steps_pass_no_hint_unless_guide_train():
         Spy(TrainConfig(preset="small", max_disp=16, batch=1, crop=(32, 64), guide_train=flag),
             device="cpu").step(batch)
     assert calls == [False, True]
+
+
+def test_a_checkpoint_from_before_the_guided_stage_resumes_with_its_adam_state(tmp_path):
+    # a user's checkpoints/latest.pt of last round: unguided net, Adam moments for its
+    # parameters; the guided net has more parameters (the stage comes last)
+    from dataclasses import replace
+
+    from online.checkpoint import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    unguided = replace(get_preset("small"), guided=False, max_disp=16)
+    cfg = TrainConfig(preset="small", max_disp=16, batch=1, crop=(32, 64))
+    old = Trainer(cfg, net=MultiscopicNet(unguided), device="cpu")
+    c = torch.rand(1, 3, 32, 64)
+    batch = {"images": {"center": c, "right": c.roll(2, -1)}, "scales": {"right": torch.ones(1)}}
+    old.step(batch)
+    save_checkpoint(tmp_path / "latest.pt", old)
+    new = Trainer(cfg, device="cpu")
+    load_checkpoint(tmp_path / "latest.pt", new)
+    assert new.step_count == 1
+    w = "features.conv0.0.body.0.weight"
+    moments = new.optimizer.state[dict(new.net.named_parameters())[w]]["exp_avg"]
+    old_moments = old.optimizer.state[dict(old.net.named_parameters())[w]]["exp_avg"]
+    assert torch.equal(moments, old_moments)  # kept, on the right parameter
+    assert new.step(batch)["skipped"] == 0.0 and new.step_count == 2
