@@ -139,6 +139,14 @@ class Trainer:
                                   f"no such stages; use 'all'")
             for name, prm in self.net.named_parameters():
                 prm.requires_grad_(name.startswith(prefixes))
+        if self.net.guided and not (cfg.guide and cfg.guide_train):
+            # no step passes a hint, so the guided stage gets no gradient: freeze it, or DDP
+            # waits for gradients that never come ("parameters that were not used")
+            if cfg.trainable == "guide":
+                raise ConfigError("train trainable 'guide': the guided stage trains only on "
+                                  "hints; set guide_train: true")
+            for prm in self.net.guide_stage.parameters():
+                prm.requires_grad_(False)
         if _distributed():
             from torch.nn.parallel import DistributedDataParallel as DDP
 
