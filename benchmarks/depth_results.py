@@ -29,7 +29,7 @@ from capture.multiview import Multiview
 from online.adapt import AdaptConfig, ProxiedScene, adapt
 from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 from online.fusion import fuse_sides
-from online.guide import GUIDE_PROXY, pair_guides
+from online.guide import GUIDE_PROXY, map_guides
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
 from online.regions import REGIONS, metrics_by_region, region_masks
@@ -90,8 +90,7 @@ def _guides(mv: Multiview, ps: ProxiedScene | None, views) -> dict[str, torch.Te
     """The scene's proxy as each pair's hint (online/guide.py), or None (unguided)."""
     if ps is None:
         return None
-    return pair_guides(torch.from_numpy(ps.proxy)[None, None], torch.from_numpy(ps.keep)[None, None],
-                       {v: torch.tensor([float(mv.scale(v))]) for v in views}, views)
+    return map_guides(ps.proxy, ps.keep, {v: float(mv.scale(v)) for v in views}, views)
 
 
 def net_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None) -> np.ndarray:

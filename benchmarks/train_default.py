@@ -30,7 +30,7 @@ import torch
 from benchmarks.common import shared_data_dir
 from online.adapt import ProxiedScene, sample_batch
 from online.checkpoint import load_checkpoint, save_checkpoint
-from online.guide import GUIDE_PROXY, pair_guides
+from online.guide import GUIDE_PROXY, map_guides
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
@@ -94,10 +94,7 @@ def validate(trainer: Trainer, scenes: list[ProxiedScene]) -> dict[str, float]:
         runs = {"": None}
         if trainer.guided:
             hint, keep = (s.hint, s.hint_keep) if s.hint is not None else (s.proxy, s.keep)
-            runs["g_"] = pair_guides(torch.from_numpy(hint)[None, None],
-                                     torch.from_numpy(keep)[None, None],
-                                     {"right": torch.tensor([float(s.scales["right"])])},
-                                     ["right"])
+            runs["g_"] = map_guides(hint, keep, s.scales, ["right"])
         for tag, guides in runs.items():
             d = trainer.predict(t, guides)["right"][0][0, 0].numpy() / s.scales["right"]
             m = disparity_metrics(d, s.extra["gt"])

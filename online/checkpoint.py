@@ -167,8 +167,9 @@ def preset_of(payload: dict) -> NetPreset:
 def _check_preset(path, payload: dict, want: NetPreset) -> None:
     got = preset_of(payload)
     # max_disp may differ: the weights do not depend on it for the "disparity" upsampling;
-    # unguided weights load into a guided net (the guide's channels start at zero, refine.py)
-    loose = {"max_disp": 0, "guided": want.guided if not got.guided else got.guided}
+    # unguided weights load into a guided net (its guided stage as built, refine.py), not
+    # the other way round
+    loose = {"max_disp": 0, "guided": got.guided or want.guided}
     same = asdict(got) | loose == asdict(want) | {"max_disp": 0}
     if got.name != want.name or not same:
         raise DataError(f"checkpoint {path}: expected network preset {want.name!r}, found "

@@ -176,7 +176,7 @@ def predict_reference(trainer, batch: Batch, device=None,
         guides = {v: g.to(device) for v, g in batch_guides(
             batch.images, {v: s for v, s in batch.scales.items() if v != "center"}).items()}
     with torch.no_grad():
-        out = trainer.predict(t["images"]) if guides is None else trainer.predict(t["images"], guides)
+        out = trainer.predict(t["images"], guides)
     ref = reference_view(list(out))
     disp, log_sigma = out[ref]
     s = batch.scales[ref].reshape(-1, 1, 1)

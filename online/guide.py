@@ -1,5 +1,5 @@
-"""The guide of the guided refinement (online/refine.py): the multiscopic SGBM proxy as a
-disparity hint for each pair, and the dropout that teaches the net to use it without copying it.
+"""The hint of the guided stage (online/refine.py ``GuideStage``): the multiscopic SGBM proxy
+as a disparity hint for each pair, and the training dropout that makes holes in it.
 
 The proxy is one map of the center view in reference px (online/proxy.py); pair ``v`` reads it
 in its own units, ``D_v = s_v · P`` (s_v: the pair's baseline in reference baselines).
@@ -58,11 +58,15 @@ def scene_guides(images: dict[str, np.ndarray], scales: dict[str, float],
     """Inference: the proxy of one set of views (H, W, 3) uint8 (left/center/right; scales
     s_k) as each side pair's (1, 2, H, W) guide. Costs two SGBM runs (one with one side)."""
     proxy, keep = multiscopic_proxy(images, scales, cfg)
-    p = torch.from_numpy(proxy)[None, None]
-    k = torch.from_numpy(keep)[None, None]
-    sides = [v for v in images if v != "center"]
-    return pair_guides(p, k, {v: torch.tensor([float(scales.get(v, 1.0))]) for v in sides},
-                       sides)
+    return map_guides(proxy, keep, scales, [v for v in images if v != "center"])
+
+
+def map_guides(proxy: np.ndarray, keep: np.ndarray, scales: dict[str, float],
+               views) -> dict[str, Tensor]:
+    """:func:`pair_guides` of one scene's (H, W) proxy (reference px) and keep mask, each
+    view's scale s_v a float (1 when absent): view → (1, 2, H, W)."""
+    return pair_guides(torch.from_numpy(proxy)[None, None], torch.from_numpy(keep)[None, None],
+                       {v: torch.tensor([float(scales.get(v, 1.0))]) for v in views}, views)
 
 
 def batch_guides(images: dict[str, np.ndarray], scales: dict[str, np.ndarray],

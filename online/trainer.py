@@ -324,13 +324,6 @@ class Trainer:
             for group in self.optimizer.param_groups:
                 group["lr"] = self.cfg.lr
                 group["betas"] = self.cfg.betas
-            # Adam's moments of a weight whose shape grew since (an unguided stage's stem
-            # loaded into a guided one): start those afresh rather than fail at the next step
-            for group in self.optimizer.param_groups:
-                for p in group["params"]:
-                    st = self.optimizer.state.get(p, {})
-                    if "exp_avg" in st and st["exp_avg"].shape != p.shape:
-                        del self.optimizer.state[p]
         self.step_count = int(sd.get("step", 0))
         self.skipped_steps = int(sd.get("skipped_steps", 0))
         if "scaler" in sd and self.scaler.is_enabled():

@@ -173,8 +173,8 @@ def test_only_the_reference_pair_is_matched_and_its_disparity_is_in_working_size
     seen: list = []
     real = model.predict
 
-    def predict(images):
-        out = real(images)
+    def predict(images, guides=None):
+        out = real(images, guides)
         seen.append((set(images), out["right"][0][0, 0].numpy().copy()))
         return out
 
