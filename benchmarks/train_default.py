@@ -187,10 +187,12 @@ def main(argv=None) -> int:
         rec = {"step": trainer.step_count, "lr": lr, "dt": time.monotonic() - t, **terms}
         if trainer.step_count % args.eval_every == 0:
             rec["val_sim"] = validate(trainer, val_sim)
-            rec["val_real"] = validate(trainer, real1)
+            rec["val_real"] = validate(trainer, real1)  # {} without the shared data
+            nan = float("nan")
             print(f"step {trainer.step_count}: sim EPE {rec['val_sim']['epe']:.3f} "
-                  f"Bad-2 {rec['val_sim']['bad2']:.2f} | real EPE {rec['val_real']['epe']:.3f} "
-                  f"Bad-2 {rec['val_real']['bad2']:.2f} | guided sim "
+                  f"Bad-2 {rec['val_sim']['bad2']:.2f} | real EPE "
+                  f"{rec['val_real'].get('epe', nan):.3f} "
+                  f"Bad-2 {rec['val_real'].get('bad2', nan):.2f} | guided sim "
                   f"{rec['val_sim'].get('g_epe', float('nan')):.3f} / "
                   f"{rec['val_sim'].get('g_bad2', float('nan')):.2f} real "
                   f"{rec['val_real'].get('g_epe', float('nan')):.3f} / "

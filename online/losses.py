@@ -58,40 +58,65 @@ def _masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
 # SSIM / L_P
 
 
+def _box_filter(x: Tensor, window: int) -> Tensor:
+    """(B, C, H, W) → local means over ``window``×``window``, reflection-padded to keep the
+    size: one separable depthwise box filter (1×w then w×1) in channels_last, oneDNN's fast
+    layout for depthwise convs (forward 11.8 → 3.7 ms for 15 channels at 256×512; avg_pool2d
+    with a 5×5 window was a third of a CPU training step)."""
+    pad = window // 2
+    x = F.pad(x, (pad, pad, pad, pad), mode="reflect").contiguous(
+        memory_format=torch.channels_last)
+    n = x.shape[1]
+    k = x.new_full((n, 1, 1, window), 1.0 / window)
+    # back to NCHW: SSIM's elementwise arithmetic on NHWC maps viewed as (k, B, C, H, W)
+    # ran 10× slower than on contiguous ones
+    return F.conv2d(F.conv2d(x, k, groups=n), k.transpose(-1, -2), groups=n).contiguous()
+
+
 def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float = SSIM_C2) -> Tensor:
     """Per-pixel SSIM (B, C, H, W) of two images, box window ``window``×``window`` (odd),
-    reflection padding so the map keeps the input size."""
+    reflection padding so the map keeps the input size.
+
+    ``y`` may hold a fraction of ``x``'s batch: x (k·B, C, H, W) against y (B, C, H, W) compares
+    every block of B images of x with y (several warps of one target in one call; y's moments
+    are filtered once)."""
     _check_image("x", x)
-    _check_same("x", x, "y", y)
+    _check_image("y", y)
+    if x.shape[1:] != y.shape[1:] or x.shape[0] % y.shape[0]:
+        raise ValueError(f"y: expected the shape of x {tuple(x.shape)} (or a batch that divides "
+                         f"it), got {tuple(y.shape)}")
     if window < 1 or window % 2 == 0:
         raise ValueError(f"window: expected an odd size ≥ 1, got {window}")
     pad = window // 2
     if min(x.shape[-2:]) <= pad:
         raise ValueError(f"x: expected H, W > {pad} for a {window}×{window} window, got {tuple(x.shape)}")
 
-    # the five local moments in one separable box filter (depthwise 1×w then w×1 convs):
-    # avg_pool2d with a 5×5 window was a third of a CPU training step, the convs ~6× faster
-    c = x.shape[1]
-    stack = torch.cat([x, y, x * x, y * y, x * y], 1)
-    stack = F.pad(stack, (pad, pad, pad, pad), mode="reflect")
-    n = stack.shape[1]
-    k = stack.new_full((n, 1, 1, window), 1.0 / window)
-    m = F.conv2d(F.conv2d(stack, k, groups=n), k.transpose(-1, -2), groups=n)
-    mx, my, mxx, myy, mxy = m.split(c, 1)
+    c, b = x.shape[1], y.shape[0]
+    k = x.shape[0] // b
+    y_k = y.repeat(k, 1, 1, 1) if k > 1 else y
+    mx, mxx, mxy = _box_filter(torch.cat([x, x * x, x * y_k], 1), window).split(c, 1)
+    my, myy = _box_filter(torch.cat([y, y * y], 1), window).split(c, 1)
+    if k > 1:  # y's moments broadcast over the k blocks of x
+        mx, mxx, mxy = (t.reshape(k, b, *t.shape[1:]) for t in (mx, mxx, mxy))
+        my, myy = my[None], myy[None]
     sxx = mxx - mx * mx
     syy = myy - my * my
     sxy = mxy - mx * my
     num = (2 * mx * my + c1) * (2 * sxy + c2)
     den = (mx * mx + my * my + c1) * (sxx + syy + c2)
-    return num / den
+    out = num / den
+    return out.reshape(x.shape) if k > 1 else out
 
 
 def photometric_loss(warped: Tensor, target: Tensor, window: int = 5,
                      mask: Tensor | None = None) -> Tensor:
     """L_P = mean of (1 − SSIM(warped, target)) / 2, clamped to [0, 1] per pixel.
-    warped, target: (B, C, H, W); mask: optional (B, 1, H, W) bool of pixels to count."""
+    warped, target: (B, C, H, W) (or warped (k·B, C, H, W): k warps of one target, see
+    :func:`ssim`); mask: optional (B, 1, H, W) bool of pixels to count (warped's B)."""
     _check_image("warped", warped)
-    _check_same("warped", warped, "target", target)
+    if (target.ndim != 4 or target.shape[1:] != warped.shape[1:] or target.shape[0] == 0
+            or warped.shape[0] % target.shape[0]):
+        _check_same("warped", warped, "target", target)
     if mask is not None:
         _check_map("mask", mask, warped)
     loss = ((1.0 - ssim(warped, target, window)) / 2.0).clamp(0.0, 1.0)

@@ -178,6 +178,21 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
     return terms
 
 
+def quantile_rows(x: Tensor, q: float) -> Tensor:
+    """The ``q``-quantile (0..1) of each row of ``x`` (B, N), linearly interpolated between
+    order statistics as ``torch.quantile`` does. By selection (``kthvalue``, O(N)) instead of
+    a full sort: 62 → 8 ms for a 256×512 pair of maps on one thread."""
+    n = x.shape[1]
+    pos = q * (n - 1)
+    lo = int(math.floor(pos))
+    frac = pos - lo
+    v_lo = x.kthvalue(lo + 1, dim=1).values
+    if frac == 0.0 or lo + 1 >= n:
+        return v_lo
+    v_hi = x.kthvalue(lo + 2, dim=1).values
+    return torch.lerp(v_lo, v_hi, torch.as_tensor(frac, dtype=x.dtype, device=x.device))
+
+
 def _threshold(log_sigma: Tensor, cfg: LossConfig) -> Tensor | float:
     """T_σ for a pair of maps, from their log σ side by side (B, 1, H, 2W): the paper's fixed
     ``cfg.t_sigma``, or e^(the ``cfg.t_sigma_percentile``-th percentile of each sample's log σ
@@ -185,8 +200,7 @@ def _threshold(log_sigma: Tensor, cfg: LossConfig) -> Tensor | float:
     the gate's meaning: at a pixel the map with the larger σ is the one that learns."""
     if cfg.t_sigma_percentile is None:
         return cfg.t_sigma
-    q = torch.quantile(log_sigma.detach().flatten(1).float(), cfg.t_sigma_percentile / 100.0,
-                       dim=1)
+    q = quantile_rows(log_sigma.detach().flatten(1).float(), cfg.t_sigma_percentile / 100.0)
     # pixels AT the percentile count as confident (a flat σ map, e.g. an untrained head,
     # must not be all "uncertain"): the threshold sits just above q (1e-4 in log σ, above the
     # float rounding of the exp/log round trip)
@@ -210,22 +224,25 @@ def _loss_at_level(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor, T
         d, s = outputs[v]
         ref[v] = (d.float() / _scale(scales, v, d), s.float())
 
-    photo, unc, n_pairs = [], [], 0
+    warps, sigmas = [], []
     for src in views:  # the disparity that warps
         d_ref, log_sigma = ref[src]
         for img_view in views:  # the image that is warped
             if img_view != src and not cfg.uses_cross:
                 continue
             disp = d_ref * _scale(scales, img_view, d_ref)
-            warped = warp_to_center(images[img_view].float(), disp, img_view)
-            photo.append(photometric_loss(warped, center, cfg.ssim_window))
-            if cfg.uses_uncertainty:
-                unc.append(uncertain_l1_loss(warped, center, log_sigma))
-            n_pairs += 1
+            warps.append(warp_to_center(images[img_view].float(), disp, img_view))
+            sigmas.append(log_sigma)
+    # every warp against the center in one batch (P·B images): the mean over it is the mean
+    # of the P per-warp means (same sizes), in one SSIM call with the center's moments
+    # filtered once (a 256×512 CPU step spent a fifth of its time in four separate calls)
+    warped = torch.cat(warps, 0)
     zero = center.new_zeros(())
     terms = {
-        "photo": torch.stack(photo).mean(),
-        "unc": torch.stack(unc).mean() if unc else zero,
+        "photo": photometric_loss(warped, center, cfg.ssim_window),
+        "unc": (uncertain_l1_loss(warped, center.repeat(len(warps), 1, 1, 1),
+                                  torch.cat(sigmas, 0))
+                if cfg.uses_uncertainty else zero),
         "mutual": zero,
         "smooth": torch.stack([
             smoothness_loss(outputs[v][0].float(), center, cfg.smooth_k, cfg.smooth_threshold,

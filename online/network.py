@@ -188,10 +188,29 @@ def _block(cin: int, spec: tuple[int, int], stride: int = 1, dilation: int = 1) 
     return nn.Sequential(*layers)
 
 
+class BatchNorm3dNDHWC(nn.BatchNorm3d):
+    """BatchNorm3d that runs a channels_last_3d volume as the (N·D·H·W, C) matrix it is in
+    memory (a view, no copy): PyTorch's 3D kernel on that layout took 2–4× the time of the
+    plain one (bf16 forward + backward of a 2×8×16×64×128 volume: 21.8 → 11.8 ms on one
+    thread). Same statistics, same running averages, same state dict as ``nn.BatchNorm3d``."""
+
+    def _check_input_dim(self, x: Tensor) -> None:
+        if x.dim() not in (2, 5):
+            raise ValueError(f"expected a (B, C, D, H, W) volume, got {tuple(x.shape)}")
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() == 5 and not x.is_contiguous() and x.is_contiguous(
+                memory_format=torch.channels_last_3d):
+            n, c, d, h, w = x.shape
+            y = super().forward(x.permute(0, 2, 3, 4, 1).reshape(-1, c))
+            return y.view(n, d, h, w, c).permute(0, 4, 1, 2, 3)
+        return super().forward(x)
+
+
 def _conv3d_bn(cin: int, cout: int, stride: int = 1, relu: bool = True) -> nn.Sequential:
     mods: list[nn.Module] = [
         nn.Conv3d(cin, cout, 3, stride, padding=1, bias=False),
-        nn.BatchNorm3d(cout),
+        BatchNorm3dNDHWC(cout),
     ]
     if relu:
         mods.append(nn.ReLU(inplace=True))
@@ -262,7 +281,7 @@ def _up3d(cin: int, cout: int, mode: str) -> nn.Sequential:
     else:
         conv = [nn.Upsample(scale_factor=2.0, mode="trilinear", align_corners=False),
                 nn.Conv3d(cin, cout, 3, padding=1, bias=False)]
-    return nn.Sequential(*conv, nn.BatchNorm3d(cout))
+    return nn.Sequential(*conv, BatchNorm3dNDHWC(cout))
 
 
 class Hourglass(nn.Module):

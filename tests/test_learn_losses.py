@@ -195,3 +195,16 @@ def test_modules_equal_functions():
     assert UncertainL1Loss()(x, y, s).item() == uncertain_l1_loss(x, y, s).item()
     assert MutualLoss(t_sigma=1.2)(d1, s, d2, -s).item() == mutual_loss(d1, s, d2, -s, 1.2).item()
     assert SmoothnessLoss(k=3, gamma=5)(d1, x).item() == smoothness_loss(d1, x, k=3, gamma=5).item()
+
+
+def test_ssim_of_stacked_warps_against_one_target_is_each_warps_ssim():
+    # k warps of one target in one call (the multiscopic loss's P pairs): block i of the
+    # result is SSIM(warp i, target); a batch that does not divide is an error
+    torch.manual_seed(0)
+    target = torch.rand(2, 3, 16, 20)
+    warps = [torch.rand(2, 3, 16, 20) for _ in range(3)]
+    together = ssim(torch.cat(warps, 0), target)
+    for i, w in enumerate(warps):
+        torch.testing.assert_close(together[2 * i: 2 * i + 2], ssim(w, target))
+    with pytest.raises(ValueError, match="y: expected the shape of x"):
+        ssim(torch.rand(3, 3, 16, 20), target)

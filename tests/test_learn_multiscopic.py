@@ -162,3 +162,16 @@ def test_pyramid_levels_average_the_formula_on_pooled_inputs():
         LossConfig(pyramid=(0,))
     with pytest.raises(ValueError, match="too small"):
         multiscopic_loss(images, outputs, scales, LossConfig(pyramid=(1000,)))
+
+
+def test_quantile_rows_is_torch_quantile_by_selection():
+    from online.multiscopic import quantile_rows
+
+    torch.manual_seed(0)
+    for n in (1, 2, 7, 1000):
+        x = torch.randn(3, n)
+        for q in (0.0, 0.3, 0.7, 0.999, 1.0):
+            # to float32 rounding of the interpolation weight (torch computes it in the
+            # tensor's dtype): far below the 1e-4 margin the threshold adds
+            torch.testing.assert_close(quantile_rows(x, q), torch.quantile(x, q, dim=1),
+                                       atol=1e-4, rtol=0)

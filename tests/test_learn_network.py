@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from torch import nn
 
 from online.network import (
     PRESETS,
@@ -157,3 +158,26 @@ def test_paper_preset_runs_on_a_tiny_input():
         d, s = n(_imgs(0, (1, 3, 32, 32)), _imgs(1, (1, 3, 32, 32)))
     assert d.shape == (1, 1, 32, 32) and 0 <= d.min() and d.max() <= 32
     assert torch.isfinite(s).all()
+
+
+def test_batchnorm_on_a_channels_last_volume_matches_pytorchs_batchnorm3d():
+    # BatchNorm3dNDHWC runs the NDHWC volume as a (N·D·H·W, C) matrix: the same output,
+    # gradient and running statistics as nn.BatchNorm3d, in training and in eval mode
+    from online.network import BatchNorm3dNDHWC
+
+    torch.manual_seed(0)
+    ref, ours = nn.BatchNorm3d(4), BatchNorm3dNDHWC(4)
+    ours.load_state_dict(ref.state_dict())
+    x = torch.randn(2, 4, 3, 5, 6) * 3 + 1
+    xl = x.clone().contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+    xr = x.clone().requires_grad_()
+    for mode in ("train", "eval"):
+        getattr(ref, mode)(), getattr(ours, mode)()
+        yr, yo = ref(xr), ours(xl)
+        assert yo.is_contiguous(memory_format=torch.channels_last_3d)
+        torch.testing.assert_close(yo, yr)
+        g = torch.randn_like(yr)
+        (gr,), (go,) = torch.autograd.grad(yr, xr, g), torch.autograd.grad(yo, xl, g)
+        torch.testing.assert_close(go, gr)
+        for k, v in ref.state_dict().items():
+            torch.testing.assert_close(ours.state_dict()[k], v)
