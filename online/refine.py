@@ -63,11 +63,13 @@ class RefineStage(nn.Module):
     GUIDE_CHANNELS = 2
 
     def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
-                 guided: bool = False, anchor_sigma: float = 0.0):
+                 guided: bool = False, anchor_sigma: float = 0.0,
+                 hole_cap_px: float | None = None):
         super().__init__()
         self.limit = log_sigma_limit
         self.guided = guided
         self.anchor_sigma = anchor_sigma
+        self.hole_cap_px = hole_cap_px
         # channels_last (NHWC) activations: oneDNN's convolutions on CPU take NCHW input by
         # reordering it on every call; at full resolution those copies were a fifth of the
         # stage's time. Measured on a 256×512 three-view training step (bf16, one thread):
@@ -98,6 +100,10 @@ class RefineStage(nn.Module):
                 # in the hint's holes, the net's map re-anchored to the hints around them
                 disp = disp + (1.0 - valid) * anchor_offset(moved, valid, self.anchor_sigma)
                 moved = (guide[:, :1] - disp) * valid
+            if self.hole_cap_px is not None:
+                # a hole is no nearer than its row's background (see background_fill)
+                cap = background_fill(guide[:, :1], valid > 0.5) + self.hole_cap_px
+                disp = torch.where(valid > 0.5, disp, torch.minimum(disp, cap))
             disp = disp + moved
         warped = sample_shifted(right, -disp)
         parts = [disp / DISP_NORM, log_sigma / self.limit, center * 2.0 - 1.0,
@@ -132,6 +138,31 @@ def anchor_offset(moved: Tensor, valid: Tensor, sigma: float, min_density: float
     num = gaussian_blur(moved, sigma)
     den = gaussian_blur(valid, sigma)
     return torch.where(den > min_density, num / den.clamp_min(1e-6), torch.zeros_like(num))
+
+
+def background_fill(values: Tensor, valid: Tensor) -> Tensor:
+    """(B, 1, H, W): at each pixel the smaller of the nearest valid values to its left and to
+    its right on its row (``online.sgbm.fill_invalid``'s background fill, as the KITTI devkit
+    fills sparse maps), the value itself where valid, +inf where the row has none on either
+    side. values: (B, 1, H, W) px; valid: (B, 1, H, W) bool. No gradient.
+
+    Why the guided stage caps its holes with it: most holes of the proxy at a depth edge are
+    occlusions — background hidden in a side view — and the net's map, blurred across the
+    edge, bleeds the foreground into them. Measured with the step-5400 weights, the holes
+    capped at this fill + 1 px: Middlebury Bad-2 1.06 → 0.91 % (tsukuba 4.81 → 3.77 %, SGBM
+    4.25), ideal sim 0.89 → 0.61 %, hard sim 28.7 → 23.0 %, KITTI 10.4 → 9.8 %."""
+    values, valid = values.detach(), valid.detach()
+    w = values.shape[-1]
+    cols = torch.arange(w, device=values.device).expand_as(values)
+
+    def nearest(v: Tensor, ok: Tensor, c: Tensor) -> Tensor:  # the last valid at or before u
+        idx = torch.where(ok, c, torch.full_like(c, -1)).cummax(-1).values
+        out = v.gather(-1, idx.clamp_min(0))
+        return torch.where(idx >= 0, out, torch.full_like(out, float("inf")))
+
+    left = nearest(values, valid, cols)
+    right = nearest(values.flip(-1), valid.flip(-1), cols).flip(-1)
+    return torch.minimum(left, right)
 
 
 def upsample2(disp: Tensor, log_sigma: Tensor) -> tuple[Tensor, Tensor]:
@@ -177,13 +208,15 @@ class GuideStage(RefineStage):
     the net skips it, so its unguided output is the refinement's, bit for bit.
 
     In the hint's holes the net's map is first re-anchored to the hints around them
-    (:func:`anchor_offset`, σ = ``anchor_sigma`` px). Weights written before the stage existed
+    (:func:`anchor_offset`, σ = ``anchor_sigma`` px), then capped at the row's background
+    fill of the hint + ``hole_cap_px`` (:func:`background_fill`; None = no cap). Weights written before the stage existed
     load with the stage as it was built (its head zero): the guided output is then the hint
     where it is valid and the re-anchored net elsewhere."""
 
     def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
-                 anchor_sigma: float = 6.0):
-        super().__init__(ch, dilations, log_sigma_limit, guided=True, anchor_sigma=anchor_sigma)
+                 anchor_sigma: float = 6.0, hole_cap_px: float | None = 1.0):
+        super().__init__(ch, dilations, log_sigma_limit, guided=True, anchor_sigma=anchor_sigma,
+                         hole_cap_px=hole_cap_px)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         own = {prefix + k: v for k, v in self.state_dict().items()}

@@ -198,9 +198,53 @@ def test_an_unguided_checkpoint_gives_a_guided_output_of_hint_where_valid_else_t
         d_net, _ = new(c, r)
         d, _ = new(c, r, hint)
         off = anchor_offset((hint[:, :1] - d_net) * valid, valid, new.guide_stage.anchor_sigma)
-        want = (d_net + off).clamp_min(0)  # the stage's output is a disparity ≥ 0
+        # re-anchored, then no nearer than the row's background (the hints, 9 px) + 1 px
+        want = (d_net + off).clamp_max(9.0 + new.guide_stage.hole_cap_px).clamp_min(0)
     assert (d[..., :20] == 9.0).all()
     torch.testing.assert_close(d[..., 20:], want[..., 20:])
+
+
+def test_background_fill_is_the_smaller_nearest_valid_value_on_each_row():
+    from online.refine import background_fill
+    from online.sgbm import fill_invalid
+
+    rng = np.random.default_rng(0)
+    for density in (0.05, 0.3, 0.9):
+        d = rng.uniform(1, 50, (2, 1, 9, 40)).astype(np.float32)
+        ok = rng.random(d.shape) < density
+        ok[0, 0, 3] = False  # a row without any hint: no fill (+inf)
+        got = background_fill(torch.from_numpy(d), torch.from_numpy(ok)).numpy()
+        assert np.isinf(got[0, 0, 3]).all()
+        for b in range(2):  # the same as the numpy fill of SGBM maps (0 = none there)
+            want = fill_invalid(np.where(ok[b, 0], d[b, 0], 0.0))
+            np.testing.assert_allclose(np.where(np.isfinite(got[b, 0]), got[b, 0], 0.0), want)
+
+
+def test_the_guided_stage_keeps_the_foreground_out_of_an_occlusion_hole():
+    # a foreground square at 20 px on a 5 px background; the hint has a hole where the right
+    # view cannot see the background (left of the square) and the net's map bleeds the
+    # foreground into it: the stage caps the hole at the background + 1 px and leaves a hole
+    # whose net value is already behind the background as it is
+    from online.refine import GuideStage
+
+    stage = GuideStage(8, (1, 2), 4.0).eval()
+    h, w = 24, 64
+    truth = torch.full((1, 1, h, w), 5.0)
+    truth[..., 6:18, 30:46] = 20.0
+    valid = torch.ones(1, 1, h, w)
+    valid[..., 6:18, 14:30] = 0.0  # the occlusion strip beside the square
+    valid[..., 0:2, 50:60] = 0.0  # a hole on the background, far from the square
+    net = F.avg_pool2d(F.pad(truth, (8, 8, 0, 0), mode="replicate"), (1, 17), 1)  # blurred
+    net[..., 0:2, 50:60] = 3.0  # the net behind the background there
+    guide = torch.cat([truth * valid, valid], 1)
+    c = torch.rand(1, 3, h, w)
+    with torch.no_grad():
+        d, _ = stage(net, torch.zeros_like(net), c, c, guide)
+    hole = valid == 0
+    assert (d[hole & (net > 6.0)] <= 6.0 + 1e-5).all()  # the bleeding is cut at 5 + 1 px
+    assert (net[..., 6:18, 14:30] > 6.0).float().mean() > 0.3  # there was bleeding to cut
+    assert torch.all(d[..., 0:2, 50:60] < 5.0)  # behind the background: kept (re-anchored)
+    assert torch.equal(d[~hole], truth[~hole])  # the hint where it is valid
 
 
 def test_guide_only_training_moves_the_guided_stage_alone():
