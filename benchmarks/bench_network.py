@@ -4,8 +4,11 @@ OpenCV StereoSGBM on the same images (the baseline every ratio is against, same 
 - forward: one center–right pair, eval mode, no grad (what inference costs);
 - step: one three-view sample (center–right and center–left pairs, B = 1) through the full
   multiscopic loss with the full-resolution level and the proxy term (the proxy itself is
-  computed once per scene, not per step), backward and Adam — what one online fine-tuning
-  step costs; the small preset's coarse part alone (no refinement) is a row of its own;
+  computed once per scene, not per step), backward and Adam. Three kinds for the small
+  preset (``STEP_KINDS``): a training step (BatchNorm on the batch's statistics), the
+  daemon's fine-tuning step (BatchNorm on its running statistics: what one ``rigd finetune``
+  step costs) and a fine-tuning step of the refinement stages alone; the coarse part alone
+  (no refinement) is a row of its own;
 - forward, guided: the multiscopic proxy of the views (two SGBM runs) and the forward with it
   as the hint (online/guide.py) — what ``rigd infer`` and ``rigd eval`` cost with the default
   weights;
@@ -79,20 +82,28 @@ def _tensors(mv) -> dict[str, torch.Tensor]:
 SMALL_COARSE = replace(get_preset("small"), name="small", refine=(), hourglass_up="deconv")
 
 
-def _trainer(preset: str | NetPreset, cl: bool, bf16: bool) -> Trainer:
+def _trainer(preset: str | NetPreset, cl: bool, bf16: bool, **train) -> Trainer:
     torch.manual_seed(0)
     net = MultiscopicNet(preset, channels_last=cl)
     name = preset if isinstance(preset, str) else preset.name
     # the step of late training and of fine-tuning: full resolution in the loss pyramid and
     # the proxy term on (the most a step costs)
     loss = LossConfig(full_res_from_step=0, w_proxy=0.2)
-    return Trainer(TrainConfig(preset=name, cpu_bf16=bf16, loss=loss), net=net, device="cpu")
+    return Trainer(TrainConfig(preset=name, cpu_bf16=bf16, loss=loss, **train), net=net,
+                   device="cpu")
+
+
+# what the training steps of each row update: training from scratch (BatchNorm on the batch's
+# statistics), the daemon's fine-tuning step (`rigd finetune`: BatchNorm on its running
+# statistics, rig/app/config.py), and a fine-tuning step of the refinement stages alone
+STEP_KINDS = {"train": {}, "fine-tune": {"freeze_bn": True},
+              "fine-tune, refinement only": {"freeze_bn": True, "trainable": "refine"}}
 
 
 def bench_net(preset: str | NetPreset, variant: str, mv, repeat: int, step: bool,
-              warmup: int = 1) -> dict:
+              warmup: int = 1, step_kind: str = "train") -> dict:
     cl, bf16 = VARIANTS[variant]
-    tr = _trainer(preset, cl, bf16)
+    tr = _trainer(preset, cl, bf16, **STEP_KINDS[step_kind])
     images = _tensors(mv)
     proxy, keep = multiscopic_proxy(mv.images, {"left": 1.0, "right": 1.0})
     batch = {"images": images, "scales": {"left": torch.ones(1), "right": torch.ones(1)},
@@ -162,15 +173,16 @@ def main() -> None:
         base = sg["min_s"]
         rows.append(["sgbm", f"{h}x{w}", "opencv", base, sg["cpu_s"], "", "", 1.0, "", ""])
         small_variants = ["bf16+cl3d"] if args.quick else list(VARIANTS)
-        runs = [("small", v, "small") for v in small_variants]
-        runs.append(("small (coarse part only)", "bf16+cl3d", SMALL_COARSE))
-        for label, variant, preset in runs:
-            res = bench_net(preset, variant, mv, repeat, step=True)
+        runs = [("small", v, "small", "train") for v in small_variants]
+        runs += [(f"small, {k} step", "bf16+cl3d", "small", k) for k in list(STEP_KINDS)[1:]]
+        runs.append(("small (coarse part only)", "bf16+cl3d", SMALL_COARSE, "train"))
+        for label, variant, preset, kind in runs:
+            res = bench_net(preset, variant, mv, repeat, step=True, step_kind=kind)
             rows.append([label, f"{h}x{w}", variant, res["forward"]["min_s"],
                          res["forward"]["cpu_s"], res["step"]["min_s"], res["step"]["cpu_s"],
                          res["forward"]["min_s"] / base, res["step"]["min_s"] / base,
                          res["params"]])
-            if "forward_guided" in res:
+            if "forward_guided" in res and kind == "train":
                 fg = res["forward_guided"]
                 rows.append([f"{label}, guided (+ the proxy per frame)", f"{h}x{w}", variant,
                              fg["min_s"], fg["cpu_s"], "", "", fg["min_s"] / base, "",
