@@ -161,22 +161,29 @@ def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
     )
 
 
-def predict_reference(trainer, batch: Batch, device=None,
-                      guide: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def predict_reference(trainer, batch: Batch, device=None, guide: bool = False,
+                      pair_only: bool = False,
+                      guide_cfg=None) -> tuple[np.ndarray, np.ndarray]:
     """Center disparity (B, H, W) px in reference-baseline units and log σ (B, H, W).
     guide: a guided trainer takes each set's multiscopic proxy as its hint (online/guide.py:
-    two SGBM runs per set; the evaluations do, the live view does not)."""
+    two SGBM runs per set; the evaluations do, the live view where ``finetune.live.guided``).
+    pair_only: match the center–reference pair alone (the proxy still uses every view).
+    guide_cfg: the hint's ``online.proxy.ProxyConfig`` (default ``online.guide.GUIDE_PROXY``)."""
     import torch
 
     t = to_tensors(batch, device)
+    images = t["images"]
+    if pair_only:
+        images = {v: images[v] for v in ("center", reference_view(images))}
     guides = None
     if guide and getattr(trainer, "guided", False):
-        from online.guide import batch_guides
+        from online.guide import GUIDE_PROXY, batch_guides
 
         guides = {v: g.to(device) for v, g in batch_guides(
-            batch.images, {v: s for v, s in batch.scales.items() if v != "center"}).items()}
+            batch.images, {v: s for v, s in batch.scales.items() if v != "center"},
+            guide_cfg or GUIDE_PROXY).items() if v in images}
     with torch.no_grad():
-        out = trainer.predict(t["images"], guides)
+        out = trainer.predict(images, guides)
     ref = reference_view(list(out))
     disp, log_sigma = out[ref]
     s = batch.scales[ref].reshape(-1, 1, 1)

@@ -37,7 +37,7 @@ import statistics
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -63,6 +63,11 @@ class LiveViewConfig:
     # what keeps grab → display under a second on a CPU that also trains (at 640×480, full
     # size took 1.4 s alone); a rig file sets 1 for full detail or 4 on a very busy CPU
     scale: int = setting(2, (lambda v: v in (1, 2, 4), "1, 2 or 4"))
+    # Guide the live view's net with each set's multiscopic proxy (online/guide.py), computed
+    # from all its views at the inference size and passed to the center–right pair, as
+    # `rigd infer` does. Off by default: the hint costs two SGBM runs per frame on the CPU
+    # the trainer shares (see docs/RESULTS.md §1 for what it adds to grab → display).
+    guided: bool = False
 
 
 def batch_of(mv: Multiview) -> Batch:
@@ -134,6 +139,7 @@ class LiveView:
         self.on_frame = on_frame
         self.on_metrics = on_metrics
         self.device = device
+        self._guide_cfg = None
         self.step = 0  # training step of the weights in use
         self.shown = 0
         self.refreshes = 0
@@ -215,8 +221,20 @@ class LiveView:
         s = self.cfg.scale
         t0 = time.monotonic()
         with torch.inference_mode():
-            pred, log_sigma = predict_reference(self.model, downscale(reference_pair(batch), s),
-                                                self.device)
+            if self.cfg.guided:  # the hint from every view, the net on the shown pair only
+                if self._guide_cfg is None:
+                    from online.guide import GUIDE_PROXY
+
+                    # the hint's SGBM search at 1/scale: the range shrinks with the images
+                    # (the SGBM runs are most of what a guided frame costs more)
+                    self._guide_cfg = replace(GUIDE_PROXY,
+                                              max_disp=max(16, GUIDE_PROXY.max_disp // s))
+                pred, log_sigma = predict_reference(self.model, downscale(batch, s),
+                                                    self.device, guide=True, pair_only=True,
+                                                    guide_cfg=self._guide_cfg)
+            else:
+                pred, log_sigma = predict_reference(
+                    self.model, downscale(reference_pair(batch), s), self.device)
         self.infer_times.append(time.monotonic() - t0)
         disp, sig = pred[0] * s, log_sigma[0]  # disparity in px of the working size
         self.last_grab_ns = grab_ns(mv)

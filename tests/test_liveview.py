@@ -212,3 +212,31 @@ def test_the_sim_examples_live_scale_keeps_the_default_weights_disparity_usable(
     live_epe = np.mean([m["epe"] for m in got[:2]])
     full_epe = np.mean([m["epe"] for m in got[2:]])
     assert live_epe < 4.0 * full_epe + 1.0, (live_epe, full_epe)
+
+
+def test_a_guided_live_view_hints_the_shown_pair_from_every_view_and_is_closer_to_the_truth():
+    # finetune.live.guided: the multiscopic proxy of all three views (cross-checked) as the
+    # hint of the center–right pair, which alone is matched; with the shipped weights the
+    # guided frames are closer to the ground truth than the unguided ones on the same sets
+    from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+
+    torch.set_num_threads(1)
+    model = Trainer(TrainConfig(preset="small"))
+    load_checkpoint(DEFAULT_WEIGHTS, model)
+    seen: list = []
+    real = model.predict
+
+    def predict(images, guides=None):
+        seen.append((set(images), None if guides is None else set(guides)))
+        return real(images, guides)
+
+    model.predict = predict
+    got: dict[bool, list] = {False: [], True: []}
+    for guided in (False, True):
+        view = LiveView(LiveViewConfig(scale=1, guided=guided), lambda **_: None, model,
+                        on_metrics=lambda step, m, g=guided: got[g].append(m["epe"]))
+        for seed in (3, 4):
+            view.show(SimRig(SimConfig(width=320, height=240, focal_px=280.0, seed=seed)).capture())
+    assert seen == [({"center", "right"}, None)] * 2 + [({"center", "right"}, {"right"})] * 2
+    assert len(got[True]) == len(got[False]) == 2
+    assert np.mean(got[True]) < 0.8 * np.mean(got[False]), got
