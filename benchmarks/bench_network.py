@@ -22,7 +22,7 @@ forward, 30 s forward+backward per pair in the authors' code): it runs at 256×5
 unless ``--paper-large``; ``--quick`` keeps one repeat, the small preset's bf16 variant and the
 paper preset's forward.
 
-    python -m benchmarks.bench_network [--quick] [--threads 2] [--paper-large]
+    python -m benchmarks.bench_network [--quick] [--repeat N] [--threads 2] [--paper-large]
 """
 
 from __future__ import annotations
@@ -161,9 +161,11 @@ def main() -> None:
                     help="torch threads (use 1 while other jobs share the CPU: 2 spin-waiting "
                          "OpenMP threads on a busy 2-core machine run many times slower)")
     ap.add_argument("--paper-large", action="store_true", help="also the paper preset at 384×1248")
+    ap.add_argument("--repeat", type=int, help="timed calls per row (min taken; default 1 with "
+                    "--quick, else 3): one call's time varies by ±30 %% on this shared CPU")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    repeat = 1 if args.quick else 3
+    repeat = args.repeat or (1 if args.quick else 3)
     rows, notes = [], []
     load0 = os.getloadavg()[0]
     for h, w in SIZES:
@@ -209,7 +211,7 @@ def main() -> None:
     report("bench_network",
            ["preset", "size", "variant", "forward_s", "fwd_cpu_s", "step_s", "step_cpu_s",
             "fwd/sgbm", "step/sgbm", "params"],
-           rows, extra={"notes": notes, "bf16_accuracy": acc, "threads": args.threads,
+           rows, extra={"notes": notes, "bf16_accuracy": acc, "threads": args.threads, "repeat": repeat,
                         "time": time.strftime("%H:%M:%S")})
     for n in notes:
         print(n)
