@@ -1,9 +1,10 @@
 """The moving-eye rig: one camera on a linear rail, one image per stop.
 
 Per scene: for each configured stop, move and wait until the rail reports it is there and still,
-settle, then take a frame grabbed after the settle *and* after ``buffer_size`` further grabs —
-V4L2 queues up to that many frames, so the first frames after a stop can have been exposed while
-the carriage was still moving. After the last stop the rail returns to the first stop and takes
+settle, then take a frame grabbed after the settle *and* after ``buffer_size`` + 1 further
+grabs — V4L2 queues up to ``buffer_size`` frames, so the first frames after a stop can have
+been exposed while the carriage was still moving, and the first grab that *returns* after the
+settle may have been *exposed* before it (the one extra grab covers that). After the last stop the rail returns to the first stop and takes
 one more frame; if it does not agree with the first one, something in the scene moved while the
 camera slid, and the scene is rejected (counted; the rig carries on with the next attempt).
 
@@ -85,7 +86,8 @@ class MovingEyeRig(RigSource):
         camera: the camera (not yet opened); rail: the rail (not yet opened).
         stops_mm: stop positions in order (first = leftmost view).
         settle_s: wait after each stop before frames count.
-        buffer_size: frames the device may hold; that many grabs after the settle are skipped.
+        buffer_size: frames the device may hold; that many grabs after the settle, and one
+            more, are skipped.
         min_ncc, max_mad: the re-capture at the first stop must have at least this correlation
             and at most this mean absolute difference with the first image.
         scene_attempts: capture() retries a rejected scene this often, then raises SceneMovedError.
@@ -161,8 +163,12 @@ class MovingEyeRig(RigSource):
         actual = self.rail.move_to(stop_mm)
         if self.settle_s > 0:
             self._sleep(self.settle_s)
-        # "Next grab after now", then skip what the device queue may still hold.
-        frame = self.camera.read(self.frame_timeout_s, skip=self.buffer_size)
+        # "Next grab after now", then skip what the device queue may still hold, plus the one
+        # grab that returned after now but may have been exposed before it (a grab's timestamp
+        # is taken when it returns: a loaded machine delayed it past the request, and the rig
+        # took a frame from mid-move: tests/test_movingeye.py failed so once in four full
+        # suite runs; not reproduced in 8 runs of the file beside two busy loops)
+        frame = self.camera.read(self.frame_timeout_s, skip=self.buffer_size + 1)
         return actual, frame
 
     def _capture_once(self) -> Multiview:
