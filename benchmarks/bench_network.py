@@ -211,7 +211,8 @@ def main() -> None:
     report("bench_network",
            ["preset", "size", "variant", "forward_s", "fwd_cpu_s", "step_s", "step_cpu_s",
             "fwd/sgbm", "step/sgbm", "params"],
-           rows, extra={"notes": notes, "bf16_accuracy": acc, "threads": args.threads, "repeat": repeat,
+           rows, extra={"notes": notes, "bf16_accuracy": acc, "threads": args.threads,
+                        "repeat": repeat,
                         "time": time.strftime("%H:%M:%S")})
     for n in notes:
         print(n)

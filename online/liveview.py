@@ -139,7 +139,6 @@ class LiveView:
         self.on_frame = on_frame
         self.on_metrics = on_metrics
         self.device = device
-        self._guide_cfg = None
         self.step = 0  # training step of the weights in use
         self.shown = 0
         self.refreshes = 0
@@ -222,16 +221,14 @@ class LiveView:
         t0 = time.monotonic()
         with torch.inference_mode():
             if self.cfg.guided:  # the hint from every view, the net on the shown pair only
-                if self._guide_cfg is None:
-                    from online.guide import GUIDE_PROXY
+                from online.guide import GUIDE_PROXY
 
-                    # the hint's SGBM search at 1/scale: the range shrinks with the images
-                    # (the SGBM runs are most of what a guided frame costs more)
-                    self._guide_cfg = replace(GUIDE_PROXY,
-                                              max_disp=max(16, GUIDE_PROXY.max_disp // s))
+                # the hint's SGBM search at 1/scale: the range shrinks with the images (the
+                # SGBM runs are most of what a guided frame costs more)
+                hint_cfg = replace(GUIDE_PROXY, max_disp=max(16, GUIDE_PROXY.max_disp // s))
                 pred, log_sigma = predict_reference(self.model, downscale(batch, s),
                                                     self.device, guide=True, pair_only=True,
-                                                    guide_cfg=self._guide_cfg)
+                                                    guide_cfg=hint_cfg)
             else:
                 pred, log_sigma = predict_reference(
                     self.model, downscale(reference_pair(batch), s), self.device)

@@ -209,9 +209,10 @@ class GuideStage(RefineStage):
 
     In the hint's holes the net's map is first re-anchored to the hints around them
     (:func:`anchor_offset`, σ = ``anchor_sigma`` px), then capped at the row's background
-    fill of the hint + ``hole_cap_px`` (:func:`background_fill`; None = no cap). Weights written before the stage existed
-    load with the stage as it was built (its head zero): the guided output is then the hint
-    where it is valid and the re-anchored net elsewhere."""
+    fill of the hint + ``hole_cap_px`` (:func:`background_fill`; None = no cap). Weights
+    written before the stage existed load with the stage as it was built (its head zero): the
+    guided output is then the hint where it is valid and the re-anchored, capped net
+    elsewhere."""
 
     def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
                  anchor_sigma: float = 6.0, hole_cap_px: float | None = 1.0):

@@ -318,7 +318,8 @@ class Trainer:
         if "optimizer" in sd:
             # deep copy: Optimizer.load_state_dict keeps same-device tensors as they are, so
             # two live trainers would otherwise share (and doubly update) Adam's moments
-            self.optimizer.load_state_dict(self._fit_optimizer_state(copy.deepcopy(sd["optimizer"])))
+            opt = self._fit_optimizer_state(copy.deepcopy(sd["optimizer"]))
+            self.optimizer.load_state_dict(opt)
             # Adam's saved param groups carry the lr/betas of the run that wrote them; this run's
             # config wins (fine-tuning a checkpoint at its training lr tripled the error).
             for group in self.optimizer.param_groups:
