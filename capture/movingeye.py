@@ -4,9 +4,10 @@ Per scene: for each configured stop, move and wait until the rail reports it is 
 settle, then take a frame grabbed after the settle *and* after ``buffer_size`` + 1 further
 grabs — V4L2 queues up to ``buffer_size`` frames, so the first frames after a stop can have
 been exposed while the carriage was still moving, and the first grab that *returns* after the
-settle may have been *exposed* before it (the one extra grab covers that). After the last stop the rail returns to the first stop and takes
-one more frame; if it does not agree with the first one, something in the scene moved while the
-camera slid, and the scene is rejected (counted; the rig carries on with the next attempt).
+settle may have been *exposed* before it (the one extra grab covers that). After the last stop
+the rail returns to the first stop and takes one more frame; if it does not agree with the
+first one, something in the scene moved while the camera slid, and the scene is rejected
+(counted; the rig carries on with the next attempt).
 
 View naming by stop order: the middle stop ``(N − 1) // 2`` is ``center``; the stops before it
 are ``left``, ``left2``, … (nearest first), the stops after it ``right``, ``right2``, … So three
@@ -167,7 +168,7 @@ class MovingEyeRig(RigSource):
         # grab that returned after now but may have been exposed before it (a grab's timestamp
         # is taken when it returns: a loaded machine delayed it past the request, and the rig
         # took a frame from mid-move: tests/test_movingeye.py failed so once in four full
-        # suite runs; not reproduced in 8 runs of the file beside two busy loops)
+        # suite runs; the late-stamp test there fails without the extra grab)
         frame = self.camera.read(self.frame_timeout_s, skip=self.buffer_size + 1)
         return actual, frame
 

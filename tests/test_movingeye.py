@@ -3,6 +3,8 @@ textured scene; the fake camera delivers frames late, as a V4L2 queue does."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -167,3 +169,39 @@ def test_from_config_and_descending_stops(rig_parts):
     # first stop is still "left" (negative) when the stops run the other way
     assert mv.positions_m == pytest.approx({"left": -0.04, "center": 0.0, "right": 0.04})
     np.testing.assert_array_equal(mv.images["left"], scene.view_at(80.0))
+
+
+class _LateStampCapture(RailViewCapture):
+    """A camera whose grab exposes first and returns (is stamped) a long while later, as a
+    loaded machine's reader thread can: the first grab stamped after a stop may have been
+    exposed before it, mid-move."""
+
+    def grab(self) -> bool:
+        self.queue.append(self._expose())
+        while len(self.queue) > self.latency + 1:
+            self.queue.popleft()
+        self.current = self.queue[0]
+        time.sleep(0.2)
+        return True
+
+
+def test_a_grab_stamped_after_the_stop_but_exposed_before_it_is_not_taken():
+    sim = GrblSim()
+    scene = Scene()
+    rail = GrblRail(RailConfig(port=sim.port, speed_mm_s=1000.0, timeout_s=2.0, stops_mm=STOPS,
+                               settle_s=0.0), banner_timeout_s=0.2, reply_timeout_s=0.5,
+                    poll_s=0.01)
+
+    def factory(source, api, params):
+        return _LateStampCapture(lambda: sim.x, scene, w=W, px_per_mm=PX_PER_MM, margin=MARGIN,
+                                 latency_frames=1)
+
+    camera = OpenCVCamera(CameraConfig(source="0", width=W, height=32, fps=5.0, buffer_size=1),
+                          "center", capture_factory=factory)
+    try:
+        with MovingEyeRig(camera, rail, STOPS, settle_s=0.0, buffer_size=1) as rig:
+            mv = rig.capture()
+    finally:
+        sim.close()
+    for view, stop in zip(mv.views, STOPS, strict=True):
+        np.testing.assert_array_equal(mv.images[view], scene.view_at(stop))
