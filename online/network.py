@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from online.batchnorm import BatchNorm3dNDHWC
 from online.refine import GuideStage, Refinement
 from rig.errors import ConfigError
 
@@ -63,6 +64,7 @@ class NetPreset:
     refine_dilations: the dilated residual blocks of every refinement stage.
     guided: a guided stage after the refinement takes a sparse disparity hint (the
         multiscopic SGBM proxy, online/refine.py ``GuideStage``); without a hint it is skipped.
+    guide_channels: channels of the guided stage (None = the last refinement stage's).
     """
 
     name: str
@@ -84,6 +86,7 @@ class NetPreset:
     refine: tuple[int, ...] = ()
     refine_dilations: tuple[int, ...] = (1, 2, 4, 8, 1)
     guided: bool = False
+    guide_channels: int | None = None
 
     def __post_init__(self) -> None:
         if self.hourglass_up not in ("deconv", "trilinear"):
@@ -188,33 +191,13 @@ def _block(cin: int, spec: tuple[int, int], stride: int = 1, dilation: int = 1) 
     return nn.Sequential(*layers)
 
 
-class BatchNorm3dNDHWC(nn.BatchNorm3d):
-    """BatchNorm3d that runs a channels_last_3d volume as the (N·D·H·W, C) matrix it is in
-    memory (a view, no copy): PyTorch's 3D kernel on that layout took 2–4× the time of the
-    plain one (bf16 forward + backward of a 2×8×16×64×128 volume: 21.8 → 11.8 ms on one
-    thread). Same statistics, same running averages, same state dict as ``nn.BatchNorm3d``."""
-
-    def _check_input_dim(self, x: Tensor) -> None:
-        if x.dim() not in (2, 5):
-            raise ValueError(f"expected a (B, C, D, H, W) volume, got {tuple(x.shape)}")
-
-    def forward(self, x: Tensor) -> Tensor:
-        if x.dim() == 5 and not x.is_contiguous() and x.is_contiguous(
-                memory_format=torch.channels_last_3d):
-            n, c, d, h, w = x.shape
-            y = super().forward(x.permute(0, 2, 3, 4, 1).reshape(-1, c))
-            return y.view(n, d, h, w, c).permute(0, 4, 1, 2, 3)
-        return super().forward(x)
-
-
 def _conv3d_bn(cin: int, cout: int, stride: int = 1, relu: bool = True) -> nn.Sequential:
-    mods: list[nn.Module] = [
+    # the ReLU is fused into the BatchNorm (online/batchnorm.py); indices 0 (conv) and 1 (BN)
+    # are those of the state dicts saved when it was a module of its own
+    return nn.Sequential(
         nn.Conv3d(cin, cout, 3, stride, padding=1, bias=False),
-        BatchNorm3dNDHWC(cout),
-    ]
-    if relu:
-        mods.append(nn.ReLU(inplace=True))
-    return nn.Sequential(*mods)
+        BatchNorm3dNDHWC(cout, relu=relu),
+    )
 
 
 class FeatureExtractor(nn.Module):
@@ -351,7 +334,8 @@ class MultiscopicNet(nn.Module):
         self.uncertainty = nn.Conv2d(n_cost, 1, 3, padding=1)
         self.refinement = (Refinement(p.refine, p.refine_dilations, LOG_SIGMA_LIMIT)
                            if p.refine else None)
-        self.guide_stage = (GuideStage(p.refine[-1], p.refine_dilations, LOG_SIGMA_LIMIT)
+        self.guide_stage = (GuideStage(p.guide_channels or p.refine[-1], p.refine_dilations,
+                                       LOG_SIGMA_LIMIT)
                             if p.refine and p.guided else None)
         self._init_weights()
         if channels_last:

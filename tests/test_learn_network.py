@@ -160,24 +160,54 @@ def test_paper_preset_runs_on_a_tiny_input():
     assert torch.isfinite(s).all()
 
 
-def test_batchnorm_on_a_channels_last_volume_matches_pytorchs_batchnorm3d():
-    # BatchNorm3dNDHWC runs the NDHWC volume as a (N·D·H·W, C) matrix: the same output,
-    # gradient and running statistics as nn.BatchNorm3d, in training and in eval mode
+@pytest.mark.parametrize("relu", [False, True])
+@pytest.mark.parametrize("shape", [(2, 4, 3, 5, 6), (1, 8, 3, 5, 7), (2, 8, 4, 16, 32)])
+def test_batchnorm_on_a_channels_last_volume_matches_pytorchs_batchnorm3d(shape, relu):
+    # BatchNorm3dNDHWC runs the NDHWC volume as a (N·D·H·W, C) matrix, with its own backward
+    # on a wide view of it (online/batchnorm.py): the same output, gradients (input, weight,
+    # bias) and running statistics as nn.BatchNorm3d (+ ReLU), in training and in eval mode;
+    # voxel counts that the wide view divides (4096) and that it does not (105, odd)
     from online.network import BatchNorm3dNDHWC
 
     torch.manual_seed(0)
-    ref, ours = nn.BatchNorm3d(4), BatchNorm3dNDHWC(4)
+    c = shape[1]
+    ref, ours = nn.BatchNorm3d(c), BatchNorm3dNDHWC(c, relu=relu)
+    with torch.no_grad():
+        ref.weight.uniform_(0.5, 1.5)
+        ref.bias.normal_()
     ours.load_state_dict(ref.state_dict())
-    x = torch.randn(2, 4, 3, 5, 6) * 3 + 1
+    x = torch.randn(*shape) * 3 + 1
     xl = x.clone().contiguous(memory_format=torch.channels_last_3d).requires_grad_()
     xr = x.clone().requires_grad_()
     for mode in ("train", "eval"):
         getattr(ref, mode)(), getattr(ours, mode)()
         yr, yo = ref(xr), ours(xl)
+        if relu:
+            yr = torch.relu(yr)
         assert yo.is_contiguous(memory_format=torch.channels_last_3d)
         torch.testing.assert_close(yo, yr)
         g = torch.randn_like(yr)
-        (gr,), (go,) = torch.autograd.grad(yr, xr, g), torch.autograd.grad(yo, xl, g)
-        torch.testing.assert_close(go, gr)
+        gr = torch.autograd.grad(yr, (xr, ref.weight, ref.bias), g)
+        go = torch.autograd.grad(yo, (xl, ours.weight, ours.bias), g)
+        for a, b in zip(go, gr, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
         for k, v in ref.state_dict().items():
             torch.testing.assert_close(ours.state_dict()[k], v)
+
+
+def test_batchnorm_backward_in_bf16_agrees_with_pytorchs():
+    # under the CPU autocast the 3D volumes are bf16: the wide-view backward (accumulating in
+    # float32) gives PyTorch's bf16 gradients up to bf16's rounding of the result
+    from online.network import BatchNorm3dNDHWC
+
+    torch.manual_seed(1)
+    ref, ours = nn.BatchNorm3d(8).train(), BatchNorm3dNDHWC(8, relu=True).train()
+    x = (torch.randn(2, 8, 4, 16, 32) * 2 + 0.5).to(torch.bfloat16)
+    g = torch.randn_like(x)
+    xr = x.clone().requires_grad_()
+    xl = x.clone().contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+    (gr,) = torch.autograd.grad(torch.relu(ref(xr)), xr, g)
+    (go,) = torch.autograd.grad(ours(xl), xl, g)
+    assert go.dtype == torch.bfloat16
+    err = (go.float() - gr.float()).abs().max() / gr.float().abs().max()
+    assert err < 0.01, f"bf16 input gradient off by {err:.3%} of its range"
