@@ -58,19 +58,83 @@ def _masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
 # SSIM / L_P
 
 
-def _box_filter(x: Tensor, window: int) -> Tensor:
-    """(B, C, H, W) → local means over ``window``×``window``, reflection-padded to keep the
-    size: one separable depthwise box filter (1×w then w×1) in channels_last, oneDNN's fast
-    layout for depthwise convs (forward 11.8 → 3.7 ms for 15 channels at 256×512; avg_pool2d
-    with a 5×5 window was a third of a CPU training step)."""
+def _box_filter(x: Tensor, window: int, pad_mode: str = "reflect") -> Tensor:
+    """(B, C, H, W) → local means over ``window``×``window``, padded (``pad_mode``: "reflect",
+    or "constant" zeros) to keep the size: separable sums of shifted views (w − 1 adds along
+    each axis) on the NCHW maps. A depthwise conv needed two NHWC ↔ NCHW copies per call
+    (oneDNN's fast depthwise layout), which cost more than the sums; avg_pool2d with a 5×5
+    window was a third of a CPU training step."""
     pad = window // 2
-    x = F.pad(x, (pad, pad, pad, pad), mode="reflect").contiguous(
-        memory_format=torch.channels_last)
-    n = x.shape[1]
-    k = x.new_full((n, 1, 1, window), 1.0 / window)
-    # back to NCHW: SSIM's elementwise arithmetic on NHWC maps viewed as (k, B, C, H, W)
-    # ran 10× slower than on contiguous ones
-    return F.conv2d(F.conv2d(x, k, groups=n), k.transpose(-1, -2), groups=n).contiguous()
+    h, w = x.shape[-2:]
+    xp = F.pad(x, (pad, pad, pad, pad), mode=pad_mode)
+    rows = xp[..., 0:w] + xp[..., 1:w + 1] if window > 1 else xp[..., 0:w].clone()
+    for i in range(2, window):
+        rows += xp[..., i:i + w]
+    out = rows[..., 0:h, :] + rows[..., 1:h + 1, :] if window > 1 else rows
+    for i in range(2, window):
+        out += rows[..., i:i + h, :]
+    return out.mul_(1.0 / (window * window))
+
+
+def _box_filter_adjoint(g: Tensor, window: int) -> Tensor:
+    """The adjoint of ``_box_filter(·, window)`` (reflection padding) applied to g (B, C, H,
+    W): the box is symmetric, so its transpose is the same box over zero padding, and the
+    reflection's transpose folds the padded border back onto the rows and columns it copied."""
+    pad = window // 2
+    full = _box_filter(F.pad(g, (pad, pad, pad, pad)), window, pad_mode="constant")
+    return torch.ops.aten.reflection_pad2d_backward(full, g, [pad, pad, pad, pad])
+
+
+def _ssim_moments(x: Tensor, y: Tensor, window: int) -> tuple[Tensor, ...]:
+    """Box means of x, x², x·y (k·B, C, H, W) and of y, y² (B, C, H, W), viewed (k, B, C, H,
+    W) and (1, B, C, H, W) so that y's broadcast over the k blocks of x; and y repeated k
+    times (k·B, C, H, W)."""
+    c, b = x.shape[1], y.shape[0]
+    k = x.shape[0] // b
+    y_k = y.repeat(k, 1, 1, 1) if k > 1 else y
+    mx, mxx, mxy = _box_filter(torch.cat([x, x * x, x * y_k], 1), window).split(c, 1)
+    my, myy = _box_filter(torch.cat([y, y * y], 1), window).split(c, 1)
+    mx, mxx, mxy = (t.reshape(k, b, *t.shape[1:]) for t in (mx, mxx, mxy))
+    return mx, mxx, mxy, my[None], myy[None], y_k
+
+
+def _ssim_terms(mx, mxx, mxy, my, myy, c1: float, c2: float) -> tuple[Tensor, ...]:
+    """SSIM = n1·n2 / (d1·d2) from the box moments, and its four factors."""
+    n1 = 2 * mx * my + c1
+    n2 = 2 * (mxy - mx * my) + c2
+    d1 = mx * mx + my * my + c1
+    d2 = (mxx - mx * mx) + (myy - my * my) + c2
+    return n1 * n2 / (d1 * d2), n1, n2, d1, d2
+
+
+class _SSIMTargetFixed(torch.autograd.Function):
+    """SSIM of x against a target y that takes no gradient (the photometric loss's real
+    images), with its backward in closed form: ∂S/∂x = Bᵀ(∂S/∂μx) + 2x·Bᵀ(∂S/∂μxx) +
+    y·Bᵀ(∂S/∂μxy), B the box filter, one adjoint box filter over the three maps. Autograd's
+    backward through the same arithmetic on (k, B, C, H, W) views, the splits and the layout
+    conversions was most of the full-resolution loss level's cost."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, y: Tensor, window: int, c1: float, c2: float) -> Tensor:
+        mx, mxx, mxy, my, myy, y_k = _ssim_moments(x, y, window)
+        s, n1, n2, d1, d2 = _ssim_terms(mx, mxx, mxy, my, myy, c1, c2)
+        inv = 1.0 / (d1 * d2)
+        # the partial derivatives of S with respect to the three moments of x
+        ds_mxy = 2 * n1 * inv
+        ds_mxx = -s / d2
+        ds_mx = 2 * my * (n2 - n1) * inv - 2 * mx * s * (1.0 / d1 - 1.0 / d2)
+        shape = x.shape
+        ctx.window = window
+        ctx.save_for_backward(x, y_k, *(t.reshape(shape) for t in (ds_mx, ds_mxx, ds_mxy)))
+        return s.reshape(shape)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        x, y_k, ds_mx, ds_mxx, ds_mxy = ctx.saved_tensors
+        c = x.shape[1]
+        t_mx, t_mxx, t_mxy = _box_filter_adjoint(
+            torch.cat([g * ds_mx, g * ds_mxx, g * ds_mxy], 1), ctx.window).split(c, 1)
+        return t_mx + 2 * x * t_mxx + y_k * t_mxy, None, None, None, None
 
 
 def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float = SSIM_C2) -> Tensor:
@@ -79,7 +143,8 @@ def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float =
 
     ``y`` may hold a fraction of ``x``'s batch: x (k·B, C, H, W) against y (B, C, H, W) compares
     every block of B images of x with y (several warps of one target in one call; y's moments
-    are filtered once)."""
+    are filtered once). Where y takes no gradient (the loss's target images), the backward
+    is the closed form of :class:`_SSIMTargetFixed`."""
     _check_image("x", x)
     _check_image("y", y)
     if x.shape[1:] != y.shape[1:] or x.shape[0] % y.shape[0]:
@@ -90,22 +155,10 @@ def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float =
     pad = window // 2
     if min(x.shape[-2:]) <= pad:
         raise ValueError(f"x: expected H, W > {pad} for a {window}×{window} window, got {tuple(x.shape)}")
-
-    c, b = x.shape[1], y.shape[0]
-    k = x.shape[0] // b
-    y_k = y.repeat(k, 1, 1, 1) if k > 1 else y
-    mx, mxx, mxy = _box_filter(torch.cat([x, x * x, x * y_k], 1), window).split(c, 1)
-    my, myy = _box_filter(torch.cat([y, y * y], 1), window).split(c, 1)
-    if k > 1:  # y's moments broadcast over the k blocks of x
-        mx, mxx, mxy = (t.reshape(k, b, *t.shape[1:]) for t in (mx, mxx, mxy))
-        my, myy = my[None], myy[None]
-    sxx = mxx - mx * mx
-    syy = myy - my * my
-    sxy = mxy - mx * my
-    num = (2 * mx * my + c1) * (2 * sxy + c2)
-    den = (mx * mx + my * my + c1) * (sxx + syy + c2)
-    out = num / den
-    return out.reshape(x.shape) if k > 1 else out
+    if not (torch.is_grad_enabled() and y.requires_grad):
+        return _SSIMTargetFixed.apply(x, y, window, c1, c2)
+    mx, mxx, mxy, my, myy, _ = _ssim_moments(x, y, window)
+    return _ssim_terms(mx, mxx, mxy, my, myy, c1, c2)[0].reshape(x.shape)
 
 
 def photometric_loss(warped: Tensor, target: Tensor, window: int = 5,

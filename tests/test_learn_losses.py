@@ -208,3 +208,20 @@ def test_ssim_of_stacked_warps_against_one_target_is_each_warps_ssim():
         torch.testing.assert_close(together[2 * i: 2 * i + 2], ssim(w, target))
     with pytest.raises(ValueError, match="y: expected the shape of x"):
         ssim(torch.rand(3, 3, 16, 20), target)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_ssim_closed_form_gradient_is_autograds(k):
+    # against a target that takes no gradient (the loss's images) ssim's backward is a closed
+    # form (online/losses.py _SSIMTargetFixed): it matches finite differences (gradcheck) and
+    # autograd through the same arithmetic (the path a target with a gradient takes), at the
+    # borders (reflection padding folded back) as inside
+    x = _img(4, (k, 2, 7, 9), torch.float64).requires_grad_()
+    y = _img(5, (1, 2, 7, 9), torch.float64)
+    assert torch.autograd.gradcheck(lambda t: ssim(t, y), (x,))
+    g = torch.randn(k, 2, 7, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    closed = torch.autograd.grad(ssim(x, y), x, g)[0]
+    yg = y.clone().requires_grad_()
+    auto = torch.autograd.grad(ssim(x, yg), x, g)[0]
+    torch.testing.assert_close(closed, auto, rtol=1e-10, atol=1e-12)
+    assert closed[..., 0, :].abs().sum() > 0  # the border rows take a gradient
