@@ -171,9 +171,17 @@ def _check_preset(path, payload: dict, want: NetPreset) -> None:
     # the other way round
     loose = {"max_disp": 0, "guided": got.guided or want.guided}
     same = asdict(got) | loose == asdict(want) | {"max_disp": 0}
-    if got.name != want.name or not same:
+    if got.name != want.name:
         raise DataError(f"checkpoint {path}: expected network preset {want.name!r}, found "
                         f"{got.name!r}; pass --preset {got.name} or another checkpoint")
+    if not same:
+        # the same name, another architecture: a checkpoint written before a preset changed
+        diff = [f"{k} {v!r} (here {getattr(want, k)!r})" for k, v in asdict(got).items()
+                if k not in loose and getattr(want, k) != v]
+        raise DataError(f"checkpoint {path}: preset {got.name!r} of another architecture: "
+                        f"{', '.join(diff)}; start from the shipped weights, or carry the "
+                        f"tensors that still fit over with `python -m "
+                        f"benchmarks.change_max_disp {path} NEW.pt --max-disp {got.max_disp}`")
 
 
 def load_checkpoint(path, trainer=None, preset: str | NetPreset | None = None) -> dict:

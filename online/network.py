@@ -64,7 +64,6 @@ class NetPreset:
     refine_dilations: the dilated residual blocks of every refinement stage.
     guided: a guided stage after the refinement takes a sparse disparity hint (the
         multiscopic SGBM proxy, online/refine.py ``GuideStage``); without a hint it is skipped.
-    guide_channels: channels of the guided stage (None = the last refinement stage's).
     """
 
     name: str
@@ -86,7 +85,6 @@ class NetPreset:
     refine: tuple[int, ...] = ()
     refine_dilations: tuple[int, ...] = (1, 2, 4, 8, 1)
     guided: bool = False
-    guide_channels: int | None = None
 
     def __post_init__(self) -> None:
         if self.hourglass_up not in ("deconv", "trilinear"):
@@ -334,8 +332,7 @@ class MultiscopicNet(nn.Module):
         self.uncertainty = nn.Conv2d(n_cost, 1, 3, padding=1)
         self.refinement = (Refinement(p.refine, p.refine_dilations, LOG_SIGMA_LIMIT)
                            if p.refine else None)
-        self.guide_stage = (GuideStage(p.guide_channels or p.refine[-1], p.refine_dilations,
-                                       LOG_SIGMA_LIMIT)
+        self.guide_stage = (GuideStage(p.refine[-1], p.refine_dilations, LOG_SIGMA_LIMIT)
                             if p.refine and p.guided else None)
         self._init_weights()
         if channels_last:

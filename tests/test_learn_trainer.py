@@ -150,6 +150,36 @@ def test_bad_checkpoints_raise_one_line_data_errors(tmp_path):
         load_checkpoint(path, preset="paper")
 
 
+def test_a_checkpoint_of_another_small_architecture_names_the_change_and_carries_over(tmp_path):
+    # a checkpoint written by a small preset of another architecture (here: a slimmer
+    # full-resolution stage, 8 channels) is refused with the fields that differ and the
+    # command that carries the fitting tensors over; that command's output loads
+    from dataclasses import asdict, replace
+
+    from benchmarks.change_max_disp import change_max_disp
+    from online.network import MultiscopicNet, get_preset
+
+    old = replace(get_preset("small"), max_disp=16, refine=(24, 8))
+    torch.manual_seed(0)
+    t_old = Trainer(TrainConfig(max_disp=16), net=MultiscopicNet(old), device="cpu")
+    path = tmp_path / "old.pt"
+    save_checkpoint(path, t_old)
+    payload = torch.load(path, weights_only=True)
+    payload["preset_fields"] = asdict(old)  # as the older rigd wrote it
+    torch.save(payload, path)
+    with pytest.raises(DataError, match=r"another architecture: refine \(24, 8\)") as e:
+        load_checkpoint(path, _trainer())
+    assert "change_max_disp" in str(e.value) and "\n" not in str(e.value)
+    new = tmp_path / "new.pt"
+    dropped = change_max_disp(path, new, 16)
+    # the full-resolution stage and the guided stage (as wide as it) are the ones that differ
+    assert dropped and all(k.startswith(("refinement.stages.1.", "guide_stage.")) for k in dropped)
+    t = _trainer()
+    load_checkpoint(new, t)
+    kept = t_old.net.state_dict()["refinement.stages.0.stem.weight"]
+    torch.testing.assert_close(t.net.state_dict()["refinement.stages.0.stem.weight"], kept)
+
+
 # -- the real thing ----------------------------------------------------------------------------
 
 
