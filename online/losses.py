@@ -58,15 +58,20 @@ def _masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
 # SSIM / L_P
 
 
-def _box_filter(x: Tensor, window: int, pad_mode: str = "reflect") -> Tensor:
+def _box_filter(x: Tensor, window: int, pad_mode: str | None = "reflect") -> Tensor:
     """(B, C, H, W) → local means over ``window``×``window``, padded (``pad_mode``: "reflect",
-    or "constant" zeros) to keep the size: separable sums of shifted views (w − 1 adds along
-    each axis) on the NCHW maps. A depthwise conv needed two NHWC ↔ NCHW copies per call
-    (oneDNN's fast depthwise layout), which cost more than the sums; avg_pool2d with a 5×5
-    window was a third of a CPU training step."""
+    or "constant" zeros) to keep the size, or not (None: the (H − w + 1, W − w + 1) valid
+    part): separable sums of shifted views (w − 1 adds along each axis) on the NCHW maps. A
+    depthwise conv needed two NHWC ↔ NCHW copies per call (oneDNN's fast depthwise layout),
+    which cost more than the sums; avg_pool2d with a 5×5 window was a third of a CPU training
+    step."""
     pad = window // 2
-    h, w = x.shape[-2:]
-    xp = F.pad(x, (pad, pad, pad, pad), mode=pad_mode)
+    if pad_mode is None:
+        xp = x
+        h, w = x.shape[-2] - 2 * pad, x.shape[-1] - 2 * pad
+    else:
+        xp = F.pad(x, (pad, pad, pad, pad), mode=pad_mode)
+        h, w = x.shape[-2:]
     rows = xp[..., 0:w] + xp[..., 1:w + 1] if window > 1 else xp[..., 0:w].clone()
     for i in range(2, window):
         rows += xp[..., i:i + w]
@@ -81,7 +86,8 @@ def _box_filter_adjoint(g: Tensor, window: int) -> Tensor:
     W): the box is symmetric, so its transpose is the same box over zero padding, and the
     reflection's transpose folds the padded border back onto the rows and columns it copied."""
     pad = window // 2
-    full = _box_filter(F.pad(g, (pad, pad, pad, pad)), window, pad_mode="constant")
+    # one zero padding by 2·pad, then the valid box: the size of g padded by pad
+    full = _box_filter(F.pad(g, (2 * pad,) * 4), window, pad_mode=None)
     return torch.ops.aten.reflection_pad2d_backward(full, g, [pad, pad, pad, pad])
 
 
