@@ -8,7 +8,9 @@ bf16, 2 threads). :class:`BatchNorm3dNDHWC` keeps PyTorch's forward (1.5 ms per 
 computes the backward on a *wide* view of the same memory, (B·D·H·W / k, k·C) with k·C = 128,
 whose column sums vectorize; the k copies of each channel are folded afterwards. It can fuse
 the ReLU that follows, so that the mask is applied inside the backward instead of in a pass of
-its own (threshold_backward was another 22 ms of the step).
+its own (threshold_backward was another 22 ms of the step). On its running statistics (eval
+mode with a gradient: the daemon's fine-tuning steps) the normalisation is an affine map,
+computed on the same wide view.
 
 Same statistics, same running averages, same state dict as ``nn.BatchNorm3d``; the gradients
 agree to float rounding (tests/test_learn_network.py).
@@ -22,6 +24,15 @@ from torch import Tensor, nn
 # width of the view the backward reduces over (channels × copies): 128 fp32 lanes = 8 AVX-512
 # registers, enough to keep the column sums in registers
 _WIDE = 128
+
+
+def _copies(m: int, c: int) -> int:
+    """How many copies k of the C channels the wide (M/k, k·C) view of an (M, C) matrix holds:
+    k·C up to ``_WIDE``, M divisible by k."""
+    k = max(1, _WIDE // c)
+    while m % k:
+        k //= 2
+    return k
 
 
 class _BatchNormRows(torch.autograd.Function):
@@ -46,9 +57,7 @@ class _BatchNormRows(torch.autograd.Function):
             # ReLU's own backward kernel: 0.3 ms here, masked_fill / where took 6 ms
             gy = torch.ops.aten.threshold_backward(gy, y, 0)
         m, c = x.shape
-        k = max(1, _WIDE // c)
-        while m % k:  # the wide view needs M divisible by the copies
-            k //= 2
+        k = _copies(m, c)
         xw = x.reshape(m // k, k * c).float()
         gw = gy.reshape(m // k, k * c).float()
         xc = xw - mean.repeat(k)
@@ -93,11 +102,28 @@ class BatchNorm3dNDHWC(nn.BatchNorm3d):
                         else self.momentum)
             y = _BatchNormRows.apply(rows, self.weight, self.bias, self.running_mean,
                                      self.running_var, momentum, self.eps, self.relu)
+        elif (not self.training and self.track_running_stats and self.affine
+              and torch.is_grad_enabled()):
+            # BatchNorm on its running statistics (the daemon's fine-tuning steps) is an affine
+            # map; on the wide view its backward is two column sums instead of PyTorch's
+            # strided kernel (the fine-tuning step was slower than the training step)
+            y = self._affine_rows(rows)
         else:
             y = super().forward(rows)
             if self.relu:
                 y = torch.relu_(y)
         return y.view(n, d, h, w, c).permute(0, 4, 1, 2, 3)
+
+    def _affine_rows(self, rows: Tensor) -> Tensor:
+        """(M, C) → weight·(x − running_mean)/√(running_var + eps) + bias (+ ReLU), computed
+        on the (M/k, k·C) view in float32 and returned in ``rows``' dtype."""
+        m, c = rows.shape
+        k = _copies(m, c)
+        scale = self.weight * torch.rsqrt(self.running_var + self.eps)
+        shift = self.bias - self.running_mean * scale
+        y = torch.addcmul(shift.repeat(k), rows.reshape(m // k, k * c), scale.repeat(k))
+        y = y.to(rows.dtype).view(m, c)
+        return torch.relu_(y) if self.relu else y
 
     def extra_repr(self) -> str:
         return super().extra_repr() + (", relu=True" if self.relu else "")

@@ -195,19 +195,30 @@ def test_batchnorm_on_a_channels_last_volume_matches_pytorchs_batchnorm3d(shape,
             torch.testing.assert_close(ours.state_dict()[k], v)
 
 
-def test_batchnorm_backward_in_bf16_agrees_with_pytorchs():
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_batchnorm_backward_in_bf16_agrees_with_pytorchs(mode):
     # under the CPU autocast the 3D volumes are bf16: the wide-view backward (accumulating in
-    # float32) gives PyTorch's bf16 gradients up to bf16's rounding of the result
+    # float32) gives PyTorch's bf16 gradients up to bf16's rounding of the result, on the
+    # batch's statistics (training) and on the running ones (the daemon's fine-tuning)
     from online.network import BatchNorm3dNDHWC
 
     torch.manual_seed(1)
-    ref, ours = nn.BatchNorm3d(8).train(), BatchNorm3dNDHWC(8, relu=True).train()
+    ref, ours = nn.BatchNorm3d(8), BatchNorm3dNDHWC(8, relu=True)
+    with torch.no_grad():
+        ref.running_mean.normal_()
+        ref.running_var.uniform_(0.5, 2.0)
+    ours.load_state_dict(ref.state_dict())
+    getattr(ref, mode)(), getattr(ours, mode)()
     x = (torch.randn(2, 8, 4, 16, 32) * 2 + 0.5).to(torch.bfloat16)
     g = torch.randn_like(x)
     xr = x.clone().requires_grad_()
     xl = x.clone().contiguous(memory_format=torch.channels_last_3d).requires_grad_()
-    (gr,) = torch.autograd.grad(torch.relu(ref(xr)), xr, g)
-    (go,) = torch.autograd.grad(ours(xl), xl, g)
-    assert go.dtype == torch.bfloat16
-    err = (go.float() - gr.float()).abs().max() / gr.float().abs().max()
-    assert err < 0.01, f"bf16 input gradient off by {err:.3%} of its range"
+    yr, yo = torch.relu(ref(xr)), ours(xl)
+    assert yo.dtype == torch.bfloat16
+    torch.testing.assert_close(yo.float(), yr.float(), rtol=0.02, atol=0.02)
+    gr = torch.autograd.grad(yr, (xr, ref.weight, ref.bias), g)
+    go = torch.autograd.grad(yo, (xl, ours.weight, ours.bias), g)
+    assert go[0].dtype == torch.bfloat16
+    for a, b in zip(go, gr, strict=True):
+        err = (a.float() - b.float()).abs().max() / b.float().abs().max()
+        assert err < 0.01, f"bf16 gradient off by {err:.3%} of its range"
