@@ -40,8 +40,8 @@ class _BatchNormRows(torch.autograd.Function):
     ReLU; updates the running statistics in place like ``F.batch_norm``."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, running_mean: Tensor | None,
-                running_var: Tensor | None, momentum: float, eps: float, relu: bool) -> Tensor:
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, running_mean: Tensor,
+                running_var: Tensor, momentum: float, eps: float, relu: bool) -> Tensor:
         y, mean, invstd = torch.ops.aten.native_batch_norm(
             x, weight, bias, running_mean, running_var, True, momentum, eps)[:3]
         if relu:
@@ -63,12 +63,12 @@ class _BatchNormRows(torch.autograd.Function):
         xc = xw - mean.repeat(k)
         sum_g = gw.sum(0).view(k, c).sum(0)
         sum_gx = (gw * xc).sum(0).view(k, c).sum(0)  # Σ g·(x − mean)
-        a = invstd * weight if weight is not None else invstd
+        a = invstd * weight  # the module calls this with affine weights only
         # dx = a·(g − Σg/M) − a·invstd²·(x − mean)·Σg(x − mean)/M
         shift = (a * sum_g / m).repeat(k)
         slope = (a * invstd * invstd * sum_gx / m).repeat(k)
         gx = (gw * a.repeat(k)).sub_(shift).sub_(xc.mul_(slope))
-        grad_w = sum_gx * invstd if weight is not None and ctx.needs_input_grad[1] else None
+        grad_w = sum_gx * invstd if ctx.needs_input_grad[1] else None
         grad_b = sum_g if ctx.needs_input_grad[2] else None
         return gx.view(m, c).to(x.dtype), grad_w, grad_b, None, None, None, None, None
 

@@ -149,8 +149,8 @@ def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float =
 
     ``y`` may hold a fraction of ``x``'s batch: x (k·B, C, H, W) against y (B, C, H, W) compares
     every block of B images of x with y (several warps of one target in one call; y's moments
-    are filtered once). Where y takes no gradient (the loss's target images), the backward
-    is the closed form of :class:`_SSIMTargetFixed`."""
+    are filtered once). Where x takes a gradient and y none (the loss's target images), the
+    backward is the closed form of :class:`_SSIMTargetFixed`."""
     _check_image("x", x)
     _check_image("y", y)
     if x.shape[1:] != y.shape[1:] or x.shape[0] % y.shape[0]:
@@ -161,8 +161,10 @@ def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float =
     pad = window // 2
     if min(x.shape[-2:]) <= pad:
         raise ValueError(f"x: expected H, W > {pad} for a {window}×{window} window, got {tuple(x.shape)}")
-    if not (torch.is_grad_enabled() and y.requires_grad):
+    if torch.is_grad_enabled() and x.requires_grad and not y.requires_grad:
         return _SSIMTargetFixed.apply(x, y, window, c1, c2)
+    # no gradient wanted (evaluations, the collapse guard's held-back loss) or one into y:
+    # the plain arithmetic, without the closed form's partial derivatives
     mx, mxx, mxy, my, myy, _ = _ssim_moments(x, y, window)
     return _ssim_terms(mx, mxx, mxy, my, myy, c1, c2)[0].reshape(x.shape)
 

@@ -222,6 +222,9 @@ def test_ssim_closed_form_gradient_is_autograds(k):
     g = torch.randn(k, 2, 7, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
     closed = torch.autograd.grad(ssim(x, y), x, g)[0]
     yg = y.clone().requires_grad_()
+    with torch.no_grad():  # the plain path an evaluation takes
+        plain = ssim(x, y)
+    torch.testing.assert_close(ssim(x, y), plain, rtol=1e-12, atol=1e-12)
     auto = torch.autograd.grad(ssim(x, yg), x, g)[0]
     torch.testing.assert_close(closed, auto, rtol=1e-10, atol=1e-12)
     assert closed[..., 0, :].abs().sum() > 0  # the border rows take a gradient
