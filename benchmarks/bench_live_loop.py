@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import report, time_it
+from rig.malloc import keep_freed_memory
 
 QUICK_RIG = {"width": 256, "height": 128, "crop": [64, 128], "batch": 1, "focal_px": 200.0}
 
@@ -208,6 +209,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--duration", type=float, help="live run length in s")
     ap.add_argument("--keep-rrd", metavar="PATH", help="copy the live run's .rrd here")
     a = ap.parse_args(argv)
+    keep_freed_memory()  # the steps' freed memory stays for the next (rig/malloc.py)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = _rig(a)
     n_steps = 5 if a.quick else 10

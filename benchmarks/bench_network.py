@@ -43,6 +43,7 @@ from online.network import MultiscopicNet, NetPreset, count_parameters, get_pres
 from online.proxy import multiscopic_proxy
 from online.sgbm import sgbm_disparity
 from online.trainer import TrainConfig, Trainer
+from rig.malloc import keep_freed_memory
 
 SIZES = ((256, 512), (384, 1248))
 VARIANTS = {  # name → (channels_last_3d, bf16 autocast)
@@ -164,6 +165,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, help="timed calls per row (min taken; default 1 with "
                     "--quick, else 3): one call's time varies by ±30 %% on this shared CPU")
     args = ap.parse_args()
+    keep_freed_memory()  # the steps' freed memory stays for the next (rig/malloc.py)
     torch.set_num_threads(args.threads)
     repeat = args.repeat or (1 if args.quick else 3)
     rows, notes = [], []

@@ -35,6 +35,7 @@ from online.proxy import ProxyConfig, proxy_stats
 from online.regions import REGIONS, metrics_by_region, region_masks
 from online.sgbm import sgbm_disparity
 from online.trainer import TrainConfig, Trainer
+from rig.malloc import keep_freed_memory
 
 ROOT = Path(__file__).resolve().parent.parent
 SIM_SEED, HARD_SEED = 4242, 4243  # never used in training (benchmarks/train_default.py)
@@ -296,6 +297,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "depth.json"))
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
+    keep_freed_memory()  # the steps' freed memory stays for the next (rig/malloc.py)
     res = run(args.quick, Path(args.weights), threads=args.threads)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1, default=float))

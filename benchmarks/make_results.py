@@ -68,6 +68,7 @@ from online.network import match
 from online.sgbm import sgbm_disparity
 from online.trainer import TrainConfig, Trainer
 from rig.errors import DataError
+from rig.malloc import keep_freed_memory
 
 ROOT = Path(__file__).resolve().parent.parent
 TEST_SEED = 9001  # the held-out sim test set; training scenes use other seeds (sim-train.yaml: 1)
@@ -766,6 +767,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    keep_freed_memory()  # the steps' freed memory stays for the next (rig/malloc.py)
     args.sections = [s.strip() for s in args.only.split(",") if s.strip()]
     bad = [s for s in args.sections if s not in SECTIONS]
     if bad:

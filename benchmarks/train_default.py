@@ -35,6 +35,7 @@ from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
 from online.trainer import TrainConfig, Trainer
+from rig.malloc import keep_freed_memory
 
 
 def scene_from_multiview(mv, name: str, max_disp: int = 64) -> ProxiedScene:
@@ -139,6 +140,7 @@ def main(argv=None) -> int:
                     help="step where the warm-up + cosine schedule starts (the --init weights' "
                          "step for a continuation run; repeat it with --resume)")
     args = ap.parse_args(argv)
+    keep_freed_memory()  # the steps' freed memory stays for the next (rig/malloc.py)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -16,6 +16,7 @@ import sys
 from rig import __version__
 from rig.app.commands.args import add_log_level_arg
 from rig.errors import RigdError
+from rig.malloc import keep_freed_memory
 
 # Command name → module, in `rigd --help` order. Only the module of the command being run is
 # imported (the learner's pull in torch, seconds of start-up that `rigd devices` need not pay).
@@ -107,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
     setup_logging(args.log_level)
+    # every learner step frees and reallocates the same memory: keep it (rig/malloc.py)
+    keep_freed_memory()
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
