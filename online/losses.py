@@ -4,7 +4,8 @@ Shapes: images (B, C, H, W) in [0, 1]; disparity and log σ (B, 1, H, W). Every 
 returns a scalar (mean over the batch and pixels: the paper writes sums, the mean makes λ
 independent of the crop size) and checks its shapes first with "expected …, got …" messages.
 
-- :func:`photometric_loss`: (1 − SSIM) / 2 with a 5×5 box window (L_P of one warped image).
+- :func:`photometric_loss`: (1 − SSIM) / 2 with a 5×5 box window (L_P of one warped image);
+  on CPU a native kernel computes it with its gradient in one pass (online/native).
 - :func:`uncertain_l1_loss`: √2/σ · |I_w − I_c| + log σ (L_σ of one warped image), from the
   head's s = log σ: √2 · e^(−s) · |I_w − I_c| + s. Its minimum over σ is at σ = √2·|I_w − I_c|.
 - :func:`mutual_loss`: uncertainty-aware mutual supervision between two disparity maps
@@ -20,6 +21,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from online import native
 
 SSIM_C1 = 0.01**2  # (k1 · L)² with dynamic range L = 1
 SSIM_C2 = 0.03**2
@@ -143,14 +146,7 @@ class _SSIMTargetFixed(torch.autograd.Function):
         return t_mx + 2 * x * t_mxx + y_k * t_mxy, None, None, None, None
 
 
-def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float = SSIM_C2) -> Tensor:
-    """Per-pixel SSIM (B, C, H, W) of two images, box window ``window``×``window`` (odd),
-    reflection padding so the map keeps the input size.
-
-    ``y`` may hold a fraction of ``x``'s batch: x (k·B, C, H, W) against y (B, C, H, W) compares
-    every block of B images of x with y (several warps of one target in one call; y's moments
-    are filtered once). Where x takes a gradient and y none (the loss's target images), the
-    backward is the closed form of :class:`_SSIMTargetFixed`."""
+def _check_ssim_args(x: Tensor, y: Tensor, window: int) -> None:
     _check_image("x", x)
     _check_image("y", y)
     if x.shape[1:] != y.shape[1:] or x.shape[0] % y.shape[0]:
@@ -161,6 +157,17 @@ def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float =
     pad = window // 2
     if min(x.shape[-2:]) <= pad:
         raise ValueError(f"x: expected H, W > {pad} for a {window}×{window} window, got {tuple(x.shape)}")
+
+
+def ssim(x: Tensor, y: Tensor, window: int = 5, c1: float = SSIM_C1, c2: float = SSIM_C2) -> Tensor:
+    """Per-pixel SSIM (B, C, H, W) of two images, box window ``window``×``window`` (odd),
+    reflection padding so the map keeps the input size.
+
+    ``y`` may hold a fraction of ``x``'s batch: x (k·B, C, H, W) against y (B, C, H, W) compares
+    every block of B images of x with y (several warps of one target in one call; y's moments
+    are filtered once). Where x takes a gradient and y none (the loss's target images), the
+    backward is the closed form of :class:`_SSIMTargetFixed`."""
+    _check_ssim_args(x, y, window)
     if torch.is_grad_enabled() and x.requires_grad and not y.requires_grad:
         return _SSIMTargetFixed.apply(x, y, window, c1, c2)
     # no gradient wanted (evaluations, the collapse guard's held-back loss) or one into y:
@@ -180,8 +187,37 @@ def photometric_loss(warped: Tensor, target: Tensor, window: int = 5,
         _check_same("warped", warped, "target", target)
     if mask is not None:
         _check_map("mask", mask, warped)
+    elif _native_photometric_applies(warped, target, window):
+        return _PhotometricNative.apply(warped, target, window)
     loss = ((1.0 - ssim(warped, target, window)) / 2.0).clamp(0.0, 1.0)
     return _masked_mean(loss, mask)
+
+
+def _native_photometric_applies(warped: Tensor, target: Tensor, window: int) -> bool:
+    """Whether :class:`_PhotometricNative` computes this loss: float32 CPU maps, a target
+    that takes no gradient, and the kernel built (online/native)."""
+    if not (warped.device.type == target.device.type == "cpu"
+            and warped.dtype == target.dtype == torch.float32 and not target.requires_grad):
+        return False
+    _check_ssim_args(warped, target, window)
+    return native.photometric_kernel() is not None
+
+
+class _PhotometricNative(torch.autograd.Function):
+    """L_P (no mask) and its gradient in one native pass (online/native/photometric.c): the
+    forward computes dL/dx with the value, the backward scales it by the incoming gradient."""
+
+    @staticmethod
+    def forward(ctx, warped: Tensor, target: Tensor, window: int) -> Tensor:
+        loss, grad = native.photometric(warped, target, window, SSIM_C1, SSIM_C2,
+                                        want_grad=ctx.needs_input_grad[0])
+        ctx.save_for_backward(grad if grad is not None else loss.new_zeros(()))
+        return loss
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        (grad,) = ctx.saved_tensors
+        return grad * g, None, None
 
 
 # ---------------------------------------------------------------------------------------------
