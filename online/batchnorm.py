@@ -12,6 +12,10 @@ its own (threshold_backward was another 22 ms of the step). On its running stati
 mode with a gradient: the daemon's fine-tuning steps) the normalisation is an affine map,
 computed on the same wide view.
 
+Where the native kernels are built (online/native, ``batchnorm.c``) the training-mode forward
+and backward run in C instead: two passes each over the bf16 voxels, lane sums in registers,
+no float32 copies of the volume (the Python wide-view path below is the fallback).
+
 Same statistics, same running averages, same state dict as ``nn.BatchNorm3d``; the gradients
 agree to float rounding (tests/test_learn_network.py).
 """
@@ -20,6 +24,8 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+
+from online import native
 
 # width of the view the backward reduces over (channels × copies): 128 fp32 lanes = 8 AVX-512
 # registers, enough to keep the column sums in registers
@@ -42,10 +48,17 @@ class _BatchNormRows(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, running_mean: Tensor,
                 running_var: Tensor, momentum: float, eps: float, relu: bool) -> Tensor:
-        y, mean, invstd = torch.ops.aten.native_batch_norm(
-            x, weight, bias, running_mean, running_var, True, momentum, eps)[:3]
-        if relu:
-            y = y.relu_()
+        ctx.native = native.batchnorm_applies(x)
+        if ctx.native:
+            # one statistics pass and one transform (+ ReLU) pass in C (online/native)
+            y, mean, invstd, var = native.batchnorm_forward(x, weight, bias, eps, relu)
+            running_mean.mul_(1.0 - momentum).add_(mean, alpha=momentum)
+            running_var.mul_(1.0 - momentum).add_(var, alpha=momentum)
+        else:
+            y, mean, invstd = torch.ops.aten.native_batch_norm(
+                x, weight, bias, running_mean, running_var, True, momentum, eps)[:3]
+            if relu:
+                y = y.relu_()
         ctx.relu = relu
         ctx.save_for_backward(x, y if relu else None, weight, mean, invstd)
         return y
@@ -53,6 +66,10 @@ class _BatchNormRows(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gy: Tensor):
         x, y, weight, mean, invstd = ctx.saved_tensors
+        if ctx.native:
+            gx, grad_w, grad_b = native.batchnorm_backward(x, gy, y, weight, mean, invstd)
+            return (gx, grad_w if ctx.needs_input_grad[1] else None,
+                    grad_b if ctx.needs_input_grad[2] else None, None, None, None, None, None)
         if ctx.relu:
             # ReLU's own backward kernel: 0.3 ms here, masked_fill / where took 6 ms
             gy = torch.ops.aten.threshold_backward(gy, y, 0)

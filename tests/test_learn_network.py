@@ -160,9 +160,24 @@ def test_paper_preset_runs_on_a_tiny_input():
     assert torch.isfinite(s).all()
 
 
+@pytest.fixture(params=["native", "pytorch"])
+def bn_path(request, monkeypatch):
+    """Both implementations of the training-mode batch norm: the C kernels (online/native,
+    skipped where they do not build) and the PyTorch wide-view fallback."""
+    from online import native
+
+    if request.param == "native":
+        if native.kernel("rigd_bn_stats") is None:
+            pytest.skip("the native kernels did not build here")
+    else:
+        monkeypatch.setattr(native, "_lib", None)
+        monkeypatch.setattr(native, "_tried", True)
+    return request.param
+
+
 @pytest.mark.parametrize("relu", [False, True])
 @pytest.mark.parametrize("shape", [(2, 4, 3, 5, 6), (1, 8, 3, 5, 7), (2, 8, 4, 16, 32)])
-def test_batchnorm_on_a_channels_last_volume_matches_pytorchs_batchnorm3d(shape, relu):
+def test_batchnorm_on_a_channels_last_volume_matches_pytorchs_batchnorm3d(shape, relu, bn_path):
     # BatchNorm3dNDHWC runs the NDHWC volume as a (N·D·H·W, C) matrix, with its own backward
     # on a wide view of it (online/batchnorm.py): the same output, gradients (input, weight,
     # bias) and running statistics as nn.BatchNorm3d (+ ReLU), in training and in eval mode;
@@ -196,7 +211,7 @@ def test_batchnorm_on_a_channels_last_volume_matches_pytorchs_batchnorm3d(shape,
 
 
 @pytest.mark.parametrize("mode", ["train", "eval"])
-def test_batchnorm_backward_in_bf16_agrees_with_pytorchs(mode):
+def test_batchnorm_backward_in_bf16_agrees_with_pytorchs(mode, bn_path):
     # under the CPU autocast the 3D volumes are bf16: the wide-view backward (accumulating in
     # float32) gives PyTorch's bf16 gradients up to bf16's rounding of the result, on the
     # batch's statistics (training) and on the running ones (the daemon's fine-tuning)

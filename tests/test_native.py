@@ -23,7 +23,7 @@ def pytorch_only(monkeypatch):
     """The loss as if the kernel had not been built."""
     def use(flag: bool):
         if flag:
-            monkeypatch.setattr(native, "_kernel", None)
+            monkeypatch.setattr(native, "_lib", None)
             monkeypatch.setattr(native, "_tried", True)
         else:
             monkeypatch.undo()

@@ -1,5 +1,6 @@
-"""Native (C) CPU kernels for the loss, compiled on first use, with the PyTorch code as the
-fallback.
+"""Native (C) CPU kernels, compiled on first use, with the PyTorch code as the fallback: the
+photometric loss (``photometric.c``) and the 3D part's training-mode batch norm
+(``batchnorm.c``, used by online/batchnorm.py).
 
 The photometric loss at full resolution is two dozen memory-bound passes over (k·B, 3, H, W)
 maps when PyTorch runs it one op at a time; ``photometric.c`` does the same arithmetic (SSIM
@@ -7,12 +8,12 @@ from box moments, the clamp, the mean, and the gradient in closed form) plane by
 scratch buffers that stay in cache. Measured on this 2-core machine, the loss of four warps at
 256×512 (3 channels) forward + backward: see benchmarks/bench_network.py and docs/RESULTS.md.
 
-The kernel is built with the system C compiler (``cc``, or ``$CC``) into a cache folder
+The kernels are built with the system C compiler (``cc``, or ``$CC``) into one library in a cache folder
 (``$RIGD_CACHE``, else ``$XDG_CACHE_HOME/rigd``, else ``~/.cache/rigd``), keyed by the source,
 the flags and the CPU, and loaded with ctypes; the calls release the GIL, so the planes are
 split over ``torch.get_num_threads()`` Python threads. Where there is no compiler, the build
-fails, or ``RIGD_NATIVE=0``, :func:`photometric_kernel` returns None and the callers keep the
-PyTorch path (online/losses.py), which the tests hold equal to this one.
+fails, or ``RIGD_NATIVE=0``, :func:`kernel` returns None and the callers keep the PyTorch
+path (online/losses.py, online/batchnorm.py), which the tests hold equal to this one.
 """
 
 from __future__ import annotations
@@ -34,12 +35,23 @@ from torch import Tensor
 
 log = logging.getLogger("rigd.native")
 
-SOURCE = Path(__file__).with_name("photometric.c")
+SOURCES = tuple(sorted(Path(__file__).parent.glob("*.c")))
 FLAGS = ("-O3", "-march=native", "-fPIC", "-shared")
 FLAGS_PORTABLE = ("-O3", "-fPIC", "-shared")
 
+_vp, _int, _long, _float = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float
+# exported function → (restype, argtypes)
+SIGNATURES = {
+    "rigd_photometric": (_int, [_vp] * 4 + [_int] * 6 + [_float] * 3),
+    "rigd_bn_stats": (None, [_vp, _int, _long, _long, _vp, _vp]),
+    "rigd_bn_forward": (None, [_vp, _vp, _int, _long, _long, _vp, _vp, _int]),
+    "rigd_bn_backward_sums": (None, [_vp, _vp, _vp, _int, _long, _long, _vp, _vp, _vp]),
+    "rigd_bn_backward_dx": (None, [_vp, _vp, _vp, _vp, _int, _long, _long] + [_vp] * 4),
+}
+LANES = 128  # batchnorm.c's lane width
+
 _lock = threading.Lock()
-_kernel: ctypes._CFuncPtr | None = None
+_lib: ctypes.CDLL | None = None
 _tried = False
 _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
@@ -68,8 +80,8 @@ def _build(cc: str, flags: tuple[str, ...], out: Path) -> bool:
     fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".so.tmp")
     os.close(fd)
     try:
-        res = subprocess.run([cc, *flags, "-o", tmp, str(SOURCE)], capture_output=True,
-                             text=True, timeout=120)
+        res = subprocess.run([cc, *flags, "-o", tmp, *map(str, SOURCES)],
+                             capture_output=True, text=True, timeout=120)
         if res.returncode != 0:
             log.debug("native kernel build with %s failed: %s", " ".join(flags),
                       res.stderr.strip()[-500:])
@@ -84,40 +96,62 @@ def _build(cc: str, flags: tuple[str, ...], out: Path) -> bool:
             os.unlink(tmp)
 
 
-def _load() -> ctypes._CFuncPtr | None:
+def _load() -> ctypes.CDLL | None:
     if os.environ.get("RIGD_NATIVE", "1") == "0":
         return None
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc:
-        log.info("no C compiler: the photometric loss runs in PyTorch (slower on CPU)")
-        return None
-    src = SOURCE.read_bytes()
+    src = b"\0".join(p.read_bytes() for p in SOURCES)
     for flags in (FLAGS, FLAGS_PORTABLE):
         # not keyed by the compiler: a cached build serves a machine that has lost its compiler
         key = hashlib.sha1(b"\0".join([src, " ".join(flags).encode(),
                                        _cpu_key().encode()])).hexdigest()[:16]
-        lib = cache_dir() / f"photometric-{key}.so"
-        if lib.exists() or _build(cc, flags, lib):
+        path = cache_dir() / f"rigd-native-{key}.so"
+        if path.exists() or (cc and _build(cc, flags, path)):
             try:
-                fn = ctypes.CDLL(str(lib)).rigd_photometric
-            except OSError as e:
-                log.debug("native kernel %s did not load: %s", lib, e)
+                lib = ctypes.CDLL(str(path))
+                for name, (res, args) in SIGNATURES.items():
+                    fn = getattr(lib, name)
+                    fn.restype, fn.argtypes = res, args
+            except (OSError, AttributeError) as e:
+                log.debug("native kernels %s did not load: %s", path, e)
                 continue
-            fn.restype = ctypes.c_int
-            fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int] * 6 + [ctypes.c_float] * 3
-            return fn
-    log.info("the native photometric kernel did not build: the loss runs in PyTorch")
+            return lib
+    log.info("the native kernels did not build (%s): the loss and the 3D batch norm run in "
+             "PyTorch (slower on CPU)", "no C compiler" if not cc else "compiler failed")
     return None
 
 
-def photometric_kernel() -> ctypes._CFuncPtr | None:
-    """The compiled ``rigd_photometric`` (built once per process, cached on disk), or None."""
-    global _kernel, _tried
+def kernel(name: str) -> ctypes._CFuncPtr | None:
+    """The compiled function ``name`` (the library is built once, cached on disk), or None."""
+    global _lib, _tried
     with _lock:
         if not _tried:
-            _kernel = _load()
+            _lib = _load()
             _tried = True
-        return _kernel
+        return getattr(_lib, name) if _lib is not None else None
+
+
+def photometric_kernel() -> ctypes._CFuncPtr | None:
+    return kernel("rigd_photometric")
+
+
+def _threads(n_items: int) -> int:
+    return max(1, min(torch.get_num_threads(), n_items))
+
+
+def parallel(fn, bounds: list[int]) -> list:
+    """fn(k, i0, i1) for the k-th of the consecutive ranges of ``bounds``, one per thread
+    (ctypes calls release the GIL)."""
+    if len(bounds) == 2:
+        return [fn(0, bounds[0], bounds[1])]
+    pool = _workers(len(bounds) - 1)
+    return list(pool.map(lambda k: fn(k, bounds[k], bounds[k + 1]), range(len(bounds) - 1)))
+
+
+def split(n: int, parts: int, align: int = 1) -> list[int]:
+    """[0, …, n] cut into ``parts`` ranges whose inner bounds are multiples of ``align``."""
+    cuts = sorted({min(n, (n * i // parts) // align * align) for i in range(1, parts)} - {0, n})
+    return [0, *cuts, n]
 
 
 def _workers(n: int) -> ThreadPoolExecutor:
@@ -149,13 +183,87 @@ def photometric(x: Tensor, y: Tensor, window: int, c1: float, c2: float,
     scale = 1.0 / x.numel()
     args = (x.data_ptr(), y.data_ptr(), gx.data_ptr() if gx is not None else None,
             sums.data_ptr())
-    n = max(1, min(torch.get_num_threads(), planes))
-    bounds = [planes * i // n for i in range(n + 1)]
-
-    def run(i: int) -> int:
-        return fn(*args, bounds[i], bounds[i + 1], q, h, w, window, c1, c2, scale)
-
-    codes = [run(0)] if n == 1 else list(_workers(n).map(run, range(n)))
+    codes = parallel(lambda _, p0, p1: fn(*args, p0, p1, q, h, w, window, c1, c2, scale),
+                     split(planes, _threads(planes)))
     if any(codes):
         raise MemoryError(f"native photometric kernel: no scratch memory for {h}×{w} planes")
     return (sums.sum() * scale).to(torch.float32), gx
+
+
+# ---------------------------------------------------------------------------------------------
+# batch norm of (M, C) voxel rows (batchnorm.c)
+
+
+def batchnorm_applies(x: Tensor) -> bool:
+    """Whether the native batch norm takes these rows: (M, C) contiguous bf16 / float32 CPU,
+    C dividing the kernel's lane width, and the library built."""
+    return (x.device.type == "cpu" and x.dim() == 2 and x.is_contiguous()
+            and x.dtype in (torch.bfloat16, torch.float32) and LANES % x.shape[1] == 0
+            and x.shape[0] > 1 and kernel("rigd_bn_stats") is not None)
+
+
+def _lanes(v: Tensor) -> Tensor:
+    """A per-channel (C,) vector as the kernel's per-lane float32 (LANES,) vector."""
+    return v.detach().float().repeat(LANES // v.shape[0]).contiguous()
+
+
+def _lane_sums(fn, arrays: int, n: int) -> list[Tensor]:
+    """Run a per-lane reduction fn(k, i0, i1, *out_ptrs) over [0, n) on the threads; the
+    per-thread (LANES,) float64 partial sums, added."""
+    bounds = split(n, _threads(n // LANES), LANES)
+    outs = [torch.zeros(len(bounds) - 1, LANES, dtype=torch.float64) for _ in range(arrays)]
+    parallel(lambda k, i0, i1: fn(i0, i1, *(o[k].data_ptr() for o in outs)), bounds)
+    return [o.sum(0) for o in outs]
+
+
+def _fold(lanes: Tensor, c: int) -> Tensor:
+    return lanes.view(LANES // c, c).sum(0)
+
+
+def batchnorm_forward(x: Tensor, weight: Tensor, bias: Tensor, eps: float,
+                      relu: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Training-mode batch norm (+ ReLU) of rows x (M, C) over M: y (M, C) in x's dtype, and
+    the batch mean, 1/√(var + eps) and unbiased variance (C,) float32."""
+    m, c = x.shape
+    n, bf = m * c, int(x.dtype == torch.bfloat16)
+    stats = kernel("rigd_bn_stats")
+    s, q = _lane_sums(lambda i0, i1, ps, pq: stats(x.data_ptr(), bf, i0, i1, ps, pq), 2, n)
+    mean = _fold(s, c) / m
+    var = (_fold(q, c) / m - mean * mean).clamp_min(0.0)
+    invstd = torch.rsqrt(var + eps).float()
+    # PyTorch's own form of the transform: y = x·alpha + beta
+    alpha = weight.detach().float() * invstd
+    beta = bias.detach().float() - mean.float() * alpha
+    y = torch.empty_like(x)
+    fwd = kernel("rigd_bn_forward")
+    al, be = _lanes(alpha), _lanes(beta)
+    parallel(lambda _, i0, i1: fwd(x.data_ptr(), y.data_ptr(), bf, i0, i1, al.data_ptr(),
+                                   be.data_ptr(), int(relu)),
+             split(n, _threads(n // LANES), LANES))
+    return y, mean.float(), invstd, (var * (m / (m - 1))).float()
+
+
+def batchnorm_backward(x: Tensor, gy: Tensor, y: Tensor | None, weight: Tensor, mean: Tensor,
+                       invstd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The input gradient (M, C) and the weight and bias gradients (C,) of
+    :func:`batchnorm_forward`; y: its output where a ReLU followed (the mask), else None."""
+    m, c = x.shape
+    n, bf = m * c, int(x.dtype == torch.bfloat16)
+    gy = gy.to(x.dtype).contiguous()
+    mean_l = _lanes(mean)
+    yp = y.data_ptr() if y is not None else None
+    sums = kernel("rigd_bn_backward_sums")
+    sg, sgx = _lane_sums(lambda i0, i1, pg, pgx: sums(x.data_ptr(), gy.data_ptr(), yp, bf, i0,
+                                                      i1, mean_l.data_ptr(), pg, pgx), 2, n)
+    sum_g, sum_gx = _fold(sg, c).float(), _fold(sgx, c).float()
+    a = invstd * weight.detach().float()
+    # dx = a·(g − Σg/M) − a·invstd²·(x − mean)·Σg(x − mean)/M
+    a_l, shift_l = _lanes(a), _lanes(a * sum_g / m)
+    slope_l = _lanes(a * invstd * invstd * sum_gx / m)
+    gx = torch.empty_like(x)
+    dx = kernel("rigd_bn_backward_dx")
+    parallel(lambda _, i0, i1: dx(x.data_ptr(), gy.data_ptr(), yp, gx.data_ptr(), bf, i0, i1,
+                                  mean_l.data_ptr(), a_l.data_ptr(), shift_l.data_ptr(),
+                                  slope_l.data_ptr()),
+             split(n, _threads(n // LANES), LANES))
+    return gx, sum_gx * invstd, sum_g
