@@ -90,6 +90,28 @@ class _BatchNormRows(torch.autograd.Function):
         return gx.view(m, c).to(x.dtype), grad_w, grad_b, None, None, None, None, None
 
 
+class _AffineRows(torch.autograd.Function):
+    """Batch norm of (M, C) rows on the running statistics (+ ReLU), forward and backward in
+    the native kernels: the daemon's fine-tuning steps (BatchNorm frozen, weights trained)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, running_mean: Tensor,
+                running_var: Tensor, eps: float, relu: bool) -> Tensor:
+        invstd = torch.rsqrt(running_var.float() + eps)
+        scale = weight.detach().float() * invstd
+        y = native.affine_forward(x, scale, bias.detach().float() - running_mean * scale, relu)
+        ctx.save_for_backward(x, y if relu else None, running_mean, invstd, scale)
+        return y
+
+    @staticmethod
+    def backward(ctx, gy: Tensor):
+        x, y, mean, invstd, scale = ctx.saved_tensors
+        gx, grad_w, grad_b = native.affine_backward(x, gy, y, mean, invstd, scale,
+                                                    want_input=ctx.needs_input_grad[0])
+        return (gx, grad_w if ctx.needs_input_grad[1] else None,
+                grad_b if ctx.needs_input_grad[2] else None, None, None, None, None)
+
+
 class BatchNorm3dNDHWC(nn.BatchNorm3d):
     """BatchNorm3d (optionally + ReLU) that runs a channels_last_3d volume as the
     (N·D·H·W, C) matrix it is in memory (a view, no copy), with the fast backward of this
@@ -124,7 +146,9 @@ class BatchNorm3dNDHWC(nn.BatchNorm3d):
             # BatchNorm on its running statistics (the daemon's fine-tuning steps) is an affine
             # map; on the wide view its backward is two column sums instead of PyTorch's
             # strided kernel (the fine-tuning step was slower than the training step)
-            y = self._affine_rows(rows)
+            y = (_AffineRows.apply(rows, self.weight, self.bias, self.running_mean,
+                                   self.running_var, self.eps, self.relu)
+                 if native.batchnorm_applies(rows) else self._affine_rows(rows))
         else:
             y = super().forward(rows)
             if self.relu:

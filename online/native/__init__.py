@@ -234,36 +234,69 @@ def batchnorm_forward(x: Tensor, weight: Tensor, bias: Tensor, eps: float,
     # PyTorch's own form of the transform: y = x·alpha + beta
     alpha = weight.detach().float() * invstd
     beta = bias.detach().float() - mean.float() * alpha
-    y = torch.empty_like(x)
-    fwd = kernel("rigd_bn_forward")
-    al, be = _lanes(alpha), _lanes(beta)
-    parallel(lambda _, i0, i1: fwd(x.data_ptr(), y.data_ptr(), bf, i0, i1, al.data_ptr(),
-                                   be.data_ptr(), int(relu)),
-             split(n, _threads(n // LANES), LANES))
+    y = affine_forward(x, alpha, beta, relu)
     return y, mean.float(), invstd, (var * (m / (m - 1))).float()
 
 
-def batchnorm_backward(x: Tensor, gy: Tensor, y: Tensor | None, weight: Tensor, mean: Tensor,
-                       invstd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The input gradient (M, C) and the weight and bias gradients (C,) of
-    :func:`batchnorm_forward`; y: its output where a ReLU followed (the mask), else None."""
+def affine_forward(x: Tensor, scale: Tensor, shift: Tensor, relu: bool) -> Tensor:
+    """y = x·scale + shift per channel (+ ReLU), rows x (M, C), y in x's dtype."""
+    n, bf = x.numel(), int(x.dtype == torch.bfloat16)
+    y = torch.empty_like(x)
+    fwd = kernel("rigd_bn_forward")
+    sc, sh = _lanes(scale), _lanes(shift)
+    parallel(lambda _, i0, i1: fwd(x.data_ptr(), y.data_ptr(), bf, i0, i1, sc.data_ptr(),
+                                   sh.data_ptr(), int(relu)),
+             split(n, _threads(n // LANES), LANES))
+    return y
+
+
+def _grad_sums(x: Tensor, gy: Tensor, y: Tensor | None, mean: Tensor) -> tuple[Tensor, Tensor]:
+    """Σg and Σg·(x − mean) per channel (C,) float32, g = gy masked by y > 0 (y given)."""
     m, c = x.shape
-    n, bf = m * c, int(x.dtype == torch.bfloat16)
-    gy = gy.to(x.dtype).contiguous()
+    bf = int(x.dtype == torch.bfloat16)
     mean_l = _lanes(mean)
     yp = y.data_ptr() if y is not None else None
     sums = kernel("rigd_bn_backward_sums")
     sg, sgx = _lane_sums(lambda i0, i1, pg, pgx: sums(x.data_ptr(), gy.data_ptr(), yp, bf, i0,
-                                                      i1, mean_l.data_ptr(), pg, pgx), 2, n)
-    sum_g, sum_gx = _fold(sg, c).float(), _fold(sgx, c).float()
-    a = invstd * weight.detach().float()
-    # dx = a·(g − Σg/M) − a·invstd²·(x − mean)·Σg(x − mean)/M
-    a_l, shift_l = _lanes(a), _lanes(a * sum_g / m)
-    slope_l = _lanes(a * invstd * invstd * sum_gx / m)
+                                                      i1, mean_l.data_ptr(), pg, pgx), 2, m * c)
+    return _fold(sg, c).float(), _fold(sgx, c).float()
+
+
+def _grad_input(x: Tensor, gy: Tensor, y: Tensor | None, mean: Tensor, a: Tensor,
+                shift: Tensor, slope: Tensor) -> Tensor:
+    """a·g − shift − (x − mean)·slope per channel, g as in :func:`_grad_sums`."""
+    n, bf = x.numel(), int(x.dtype == torch.bfloat16)
+    mean_l, a_l, shift_l, slope_l = (_lanes(v) for v in (mean, a, shift, slope))
+    yp = y.data_ptr() if y is not None else None
     gx = torch.empty_like(x)
     dx = kernel("rigd_bn_backward_dx")
     parallel(lambda _, i0, i1: dx(x.data_ptr(), gy.data_ptr(), yp, gx.data_ptr(), bf, i0, i1,
                                   mean_l.data_ptr(), a_l.data_ptr(), shift_l.data_ptr(),
                                   slope_l.data_ptr()),
              split(n, _threads(n // LANES), LANES))
+    return gx
+
+
+def batchnorm_backward(x: Tensor, gy: Tensor, y: Tensor | None, weight: Tensor, mean: Tensor,
+                       invstd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The input gradient (M, C) and the weight and bias gradients (C,) of
+    :func:`batchnorm_forward`; y: its output where a ReLU followed (the mask), else None."""
+    m = x.shape[0]
+    gy = gy.to(x.dtype).contiguous()
+    sum_g, sum_gx = _grad_sums(x, gy, y, mean)
+    a = invstd * weight.detach().float()
+    # dx = a·(g − Σg/M) − a·invstd²·(x − mean)·Σg(x − mean)/M
+    gx = _grad_input(x, gy, y, mean, a, a * sum_g / m, a * invstd * invstd * sum_gx / m)
+    return gx, sum_gx * invstd, sum_g
+
+
+def affine_backward(x: Tensor, gy: Tensor, y: Tensor | None, mean: Tensor, invstd: Tensor,
+                    scale: Tensor, want_input: bool) -> tuple[Tensor | None, Tensor, Tensor]:
+    """The gradients of y = (x − mean)·invstd·weight + bias (+ ReLU; y its output, else None)
+    with respect to x (None unless ``want_input``), weight and bias: batch norm on fixed
+    (running) statistics, ``scale`` = invstd·weight."""
+    gy = gy.to(x.dtype).contiguous()
+    sum_g, sum_gx = _grad_sums(x, gy, y, mean)
+    zero = torch.zeros_like(scale)
+    gx = _grad_input(x, gy, y, mean, scale, zero, zero) if want_input else None
     return gx, sum_gx * invstd, sum_g
