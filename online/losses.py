@@ -196,7 +196,7 @@ def photometric_loss(warped: Tensor, target: Tensor, window: int = 5,
 def _native_photometric_applies(warped: Tensor, target: Tensor, window: int) -> bool:
     """Whether :class:`_PhotometricNative` computes this loss: float32 CPU maps, a target
     that takes no gradient, and the kernel built (online/native)."""
-    if not (warped.device.type == target.device.type == "cpu"
+    if not (warped.device.type == target.device.type == "cpu" and window <= native.MAX_WINDOW
             and warped.dtype == target.dtype == torch.float32 and not target.requires_grad):
         return False
     _check_ssim_args(warped, target, window)
@@ -217,7 +217,8 @@ class _PhotometricNative(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g: Tensor):
         (grad,) = ctx.saved_tensors
-        return grad * g, None, None
+        # in place: the saved gradient is this node's own and the graph is not kept
+        return grad.mul_(g), None, None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -49,6 +49,7 @@ SIGNATURES = {
     "rigd_bn_backward_dx": (None, [_vp, _vp, _vp, _vp, _int, _long, _long] + [_vp] * 4),
 }
 LANES = 128  # batchnorm.c's lane width
+MAX_WINDOW = 31  # photometric.c's row-pointer arrays hold 2r + 1 ≤ 32 rows
 
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
