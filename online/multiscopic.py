@@ -154,18 +154,28 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
     "gate_none" (of pixels × pairs, averaged over levels; no gradient)."""
     if "center" not in images:
         raise ValueError(f"images: expected a 'center' view, got {sorted(images)}")
-    levels = []
-    for p in cfg.levels(step):
-        if p == 1:
-            levels.append(_loss_at_level(images, outputs, scales, cfg))
-            continue
-        h, w = images["center"].shape[-2:]
-        if h // p < 2 or w // p < 2:
+    levels = {}
+    h, w = images["center"].shape[-2:]
+    # finest level first, each pooled from the finest one already pooled that divides it
+    # (the mean of block means is the block mean: 2 → 4 → 8 reads the full-resolution maps
+    # once, not once per level)
+    pooled: dict[int, tuple[dict, dict]] = {1: (images, outputs)}
+    for p in sorted(cfg.levels(step)):
+        if p > 1 and (h // p < 2 or w // p < 2):
             raise ValueError(f"loss pyramid level {p}: images of {h}×{w} px are too small")
-        im = {k: F.avg_pool2d(v.float(), p) for k, v in images.items()}
-        out = {k: (F.avg_pool2d(d.float(), p) / p, F.avg_pool2d(s.float(), p))
-               for k, (d, s) in outputs.items()}
-        levels.append(_loss_at_level(im, out, scales, cfg))
+        base = max(q for q in pooled if p % q == 0)
+        im, out = pooled[base]
+        if p != base:
+            f = p // base
+            im = {k: F.avg_pool2d(v.float(), f) for k, v in im.items()}
+            # disparities pooled unscaled (px of the full image) and divided by p below
+            out = {k: (F.avg_pool2d(d.float(), f), F.avg_pool2d(s.float(), f))
+                   for k, (d, s) in out.items()}
+            pooled[p] = (im, out)
+        if p > 1:
+            out = {k: (d / p, s) for k, (d, s) in out.items()}
+        levels[p] = _loss_at_level(im, out, scales, cfg)
+    levels = [levels[p] for p in cfg.levels(step)]  # the configured order (stack, mean)
     terms = levels[0] if len(levels) == 1 else {
         k: torch.stack([lv[k] for lv in levels]).mean() for k in levels[0]}
     if cfg.w_proxy > 0 and proxy is not None:

@@ -164,6 +164,33 @@ def test_pyramid_levels_average_the_formula_on_pooled_inputs():
         multiscopic_loss(images, outputs, scales, LossConfig(pyramid=(1000,)))
 
 
+def test_a_pyramid_pooled_level_from_level_equals_each_level_pooled_from_full_size():
+    """The pyramid pools 2 → 4 → 8 (each level from the finest that divides it): the same
+    terms, to float rounding, as pooling the full-size maps by each factor, also where the
+    size is not divisible (the floor crop covers the same pixels)."""
+    import torch.nn.functional as F
+
+    from online.multiscopic import _loss_at_level
+
+    g = torch.Generator().manual_seed(4)
+    h, w = 70, 90
+    images = {v: torch.rand(1, 3, h, w, generator=g) for v in ("center", "left", "right")}
+    outputs = {v: (2.0 + torch.rand(1, 1, h, w, generator=g), 0.3 * torch.randn(1, 1, h, w,
+                                                                                 generator=g))
+               for v in ("left", "right")}
+    scales = {"left": torch.tensor([1.0]), "right": torch.tensor([1.0])}
+    cfg = LossConfig(mode="full", pyramid=(8, 4, 2), full_res_from_step=0)
+    got = multiscopic_loss(images, outputs, scales, cfg, step=0)
+    per_level = []
+    for p in (8, 4, 2, 1):
+        im = {k: F.avg_pool2d(v, p) for k, v in images.items()}
+        out = {k: (F.avg_pool2d(d, p) / p, F.avg_pool2d(s_, p)) for k, (d, s_) in outputs.items()}
+        per_level.append(_loss_at_level(im, out, scales, cfg))
+    for k in ("total", "photo", "unc", "mutual", "smooth"):
+        want = torch.stack([lv[k] for lv in per_level]).mean()
+        assert float(got[k]) == pytest.approx(float(want), rel=1e-5), k
+
+
 def test_quantile_rows_is_torch_quantile_by_selection():
     from online.multiscopic import quantile_rows
 
