@@ -142,3 +142,6 @@ def test_the_build_is_cached_and_a_missing_compiler_falls_back(tmp_path):
     assert not list((tmp_path / "empty").glob("*.so"))
     # switched off
     assert _child(RIGD_CACHE=str(cache), RIGD_NATIVE="0") == "kernel False grad True"
+    # a cache folder that cannot be created (a service's read-only home): the PyTorch loss
+    (tmp_path / "a-file").write_text("")
+    assert _child(RIGD_CACHE=str(tmp_path / "a-file" / "rigd")) == "kernel False grad True"

@@ -77,9 +77,14 @@ def _cpu_key() -> str:
 
 
 def _build(cc: str, flags: tuple[str, ...], out: Path) -> bool:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".so.tmp")
-    os.close(fd)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".so.tmp")
+        os.close(fd)
+    except OSError as e:  # a read-only or missing cache folder: no build, the PyTorch path
+        log.info("native kernels: cache folder %s not writable (%s); set RIGD_CACHE",
+                 out.parent, e)
+        return False
     try:
         res = subprocess.run([cc, *flags, "-o", tmp, *map(str, SOURCES)],
                              capture_output=True, text=True, timeout=120)
