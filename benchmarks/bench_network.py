@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import report
+from online import native
 from online.guide import scene_guides
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
@@ -165,7 +166,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, help="timed calls per row (min taken; default 1 with "
                     "--quick, else 3): one call's time varies by ±30 %% on this shared CPU")
     args = ap.parse_args()
-    keep_freed_memory()  # the steps' freed memory stays for the next (rig/malloc.py)
+    kept = keep_freed_memory()  # the steps' freed memory stays for the next (rig/malloc.py)
     torch.set_num_threads(args.threads)
     repeat = args.repeat or (1 if args.quick else 3)
     rows, notes = [], []
@@ -208,13 +209,17 @@ def main() -> None:
     notes.append(f"bf16 accuracy (small, {acc['train_steps']} fp32 steps on 128x256 sim): EPE fp32 "
                  f"{acc['fp32']:.3f} px, bf16 {acc['bf16']:.3f} px, mean |diff| "
                  f"{acc['mean_abs_diff_px']:.3f} px")
+    built = native.kernel("rigd_photometric") is not None
+    paths = "built" if built else "not built, PyTorch path"
+    notes.append(f"native CPU kernels (online/native): {paths}; malloc thresholds "
+                 f"{'raised (rig/malloc.py)' if kept else 'glibc defaults'}")
     notes.append(f"load average at start {load0:.2f}, end {os.getloadavg()[0]:.2f} "
                  f"(the CPU is shared: times are min over repeats)")
     report("bench_network",
            ["preset", "size", "variant", "forward_s", "fwd_cpu_s", "step_s", "step_cpu_s",
             "fwd/sgbm", "step/sgbm", "params"],
            rows, extra={"notes": notes, "bf16_accuracy": acc, "threads": args.threads,
-                        "repeat": repeat,
+                        "repeat": repeat, "native_kernels": built, "malloc_kept": kept,
                         "time": time.strftime("%H:%M:%S")})
     for n in notes:
         print(n)

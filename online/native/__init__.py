@@ -2,17 +2,19 @@
 photometric loss (``photometric.c``) and the 3D part's training-mode batch norm
 (``batchnorm.c``, used by online/batchnorm.py).
 
-The photometric loss at full resolution is two dozen memory-bound passes over (k·B, 3, H, W)
-maps when PyTorch runs it one op at a time; ``photometric.c`` does the same arithmetic (SSIM
-from box moments, the clamp, the mean, and the gradient in closed form) plane by plane in
-scratch buffers that stay in cache. Measured on this 2-core machine, the loss of four warps at
-256×512 (3 channels) forward + backward: see benchmarks/bench_network.py and docs/RESULTS.md.
+PyTorch runs the photometric loss at full resolution as two dozen memory-bound passes over
+(k·B, 3, H, W) maps, one op at a time; ``photometric.c`` does the same arithmetic (SSIM from box
+moments, the clamp, the mean, and the gradient in closed form) row by row in buffers that stay
+in cache. The batch norm of a (M, C) voxel matrix is two passes each way over its bf16 values.
+Measured on this 2-core machine (docs/RESULTS.md §1): the loss of four warps over the pyramid
+forward + backward 76 → 16 ms; one 8-channel volume's BN forward + backward 8–10 → 3.5–4.5 ms;
+the 256×512 training step 0.555 → 0.494 s.
 
-The kernels are built with the system C compiler (``cc``, or ``$CC``) into one library in a cache folder
-(``$RIGD_CACHE``, else ``$XDG_CACHE_HOME/rigd``, else ``~/.cache/rigd``), keyed by the source,
-the flags and the CPU, and loaded with ctypes; the calls release the GIL, so the planes are
-split over ``torch.get_num_threads()`` Python threads. Where there is no compiler, the build
-fails, or ``RIGD_NATIVE=0``, :func:`kernel` returns None and the callers keep the PyTorch
+The kernels are built with the system C compiler (``cc``, or ``$CC``) into one library in a
+cache folder (``$RIGD_CACHE``, else ``$XDG_CACHE_HOME/rigd``, else ``~/.cache/rigd``), keyed by
+the sources, the flags and the CPU, and loaded with ctypes; the calls release the GIL, so the
+work is split over ``torch.get_num_threads()`` Python threads. Where there is no compiler, the
+build fails, or ``RIGD_NATIVE=0``, :func:`kernel` returns None and the callers keep the PyTorch
 path (online/losses.py, online/batchnorm.py), which the tests hold equal to this one.
 """
 
