@@ -100,6 +100,26 @@ def test_thread_count_does_not_change_the_result():
     assert torch.equal(v1, v2) and torch.equal(g1, g2)
 
 
+@needs_cc
+def test_two_threads_calling_at_once_get_their_own_results():
+    """The daemon's learner and its collapse guard / live view may evaluate the loss from two
+    threads at once: they share the kernel's worker pool and neither sees the other's data."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pairs = [_pair((1, 3, 40, 56), 2, seed=s) for s in range(2)]
+    want = [_value_and_grad(x, y, 5) for x, y in pairs]
+
+    def run(k: int):
+        x, y = pairs[k]
+        return [native.photometric(x, y, 5, SSIM_C1, SSIM_C2, want_grad=True) for _ in range(20)]
+
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(run, range(2)))
+    for k, res in enumerate(results):
+        for value, grad in res:
+            assert torch.equal(value, want[k][0]) and torch.equal(grad, want[k][1])
+
+
 def test_masked_loss_bf16_and_target_gradients_keep_the_pytorch_path(monkeypatch):
     """Cases the kernel does not take are answered by the PyTorch code, not refused."""
     calls = []

@@ -57,7 +57,6 @@ _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
 _pool: ThreadPoolExecutor | None = None
-_pool_size = 0
 
 
 def cache_dir() -> Path:
@@ -152,7 +151,7 @@ def parallel(fn, bounds: list[int]) -> list:
     (ctypes calls release the GIL)."""
     if len(bounds) == 2:
         return [fn(0, bounds[0], bounds[1])]
-    pool = _workers(len(bounds) - 1)
+    pool = _workers()
     return list(pool.map(lambda k: fn(k, bounds[k], bounds[k + 1]), range(len(bounds) - 1)))
 
 
@@ -162,14 +161,14 @@ def split(n: int, parts: int, align: int = 1) -> list[int]:
     return [0, *cuts, n]
 
 
-def _workers(n: int) -> ThreadPoolExecutor:
-    global _pool, _pool_size
+def _workers() -> ThreadPoolExecutor:
+    """One pool for the process, never replaced (a thread may be submitting to it while
+    another asks for it); it starts a thread per concurrent task, up to the CPU count."""
+    global _pool
     with _lock:
-        if _pool is None or _pool_size != n:
-            if _pool is not None:
-                _pool.shutdown(wait=False)
-            _pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="rigd-native")
-            _pool_size = n
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2),
+                                       thread_name_prefix="rigd-native")
         return _pool
 
 
