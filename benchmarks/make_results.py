@@ -110,6 +110,9 @@ class Budget:
     ablation_steps: int = 200
     ablation_batch: int = 4
     ablation_crop: tuple[int, int] = (96, 160)  # (H, W)
+    # the paper's ablation compares its loss variants: the proxy term (beyond the paper, on by
+    # default in `rigd train`) is off in every row; §0 has its own rows
+    ablation_proxy_weight: float = 0.0
     lr: float = 1e-3
     crop: tuple[int, int] = (128, 256)  # (H, W) of online fine-tuning (Middlebury, live)
     mb_steps: int = 30
@@ -210,13 +213,14 @@ def train_variant(mode: str, train_data: Path, out: Path, b: Budget, threads: in
     done = out / "DONE.json"
     want = {"mode": mode, "steps": b.ablation_steps, "batch": b.ablation_batch,
             "crop": list(b.ablation_crop), "lr": b.lr, "max_disp": b.small.max_disp,
-            "data": str(train_data)}
+            "data": str(train_data), "proxy_weight": b.ablation_proxy_weight}
     if ckpt.is_file() and done.is_file() and json.loads(done.read_text()) == want:
         return ckpt
     argv = ["train", "--data", str(train_data), "--preset", "small", "--mode", mode,
             "--steps", str(b.ablation_steps), "--batch", str(b.ablation_batch),
             "--crop", str(b.ablation_crop[0]), str(b.ablation_crop[1]), "--lr", str(b.lr),
             "--max-disp", str(b.small.max_disp), "--seed", "0",
+            "--proxy-weight", str(b.ablation_proxy_weight),
             "--out", str(out), "--log-every", "10", "--checkpoint-every", "1000000",
             "--workers", "0", "--threads", str(threads)]
     print(f"[ablation] rigd {' '.join(argv)}", flush=True)
