@@ -120,6 +120,29 @@ def test_two_threads_calling_at_once_get_their_own_results():
             assert torch.equal(value, want[k][0]) and torch.equal(grad, want[k][1])
 
 
+def _loss_in_child(q):
+    x, y = _pair((1, 3, 24, 32), 2, seed=7)
+    q.put(float(native.photometric(x, y, 5, SSIM_C1, SSIM_C2, want_grad=True)[0]))
+
+
+@needs_cc
+def test_a_forked_child_gets_its_own_worker_pool():
+    """The pool's threads do not survive fork(): a child that computes the loss (a DataLoader
+    worker could) must not wait on the parent's dead threads."""
+    import multiprocessing as mp
+
+    x, y = _pair((1, 3, 24, 32), 2, seed=7)
+    want = float(native.photometric(x, y, 5, SSIM_C1, SSIM_C2, want_grad=True)[0])
+    assert native._pool is not None or torch.get_num_threads() == 1
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    child = ctx.Process(target=_loss_in_child, args=(q,))
+    child.start()
+    child.join(timeout=120)
+    assert child.exitcode == 0
+    assert q.get(timeout=10) == pytest.approx(want, rel=1e-6)
+
+
 def test_masked_loss_bf16_and_target_gradients_keep_the_pytorch_path(monkeypatch):
     """Cases the kernel does not take are answered by the PyTorch code, not refused."""
     calls = []

@@ -161,6 +161,18 @@ def split(n: int, parts: int, align: int = 1) -> list[int]:
     return [0, *cuts, n]
 
 
+def _after_fork_in_child() -> None:
+    """A forked child (a DataLoader worker, a capture process) inherits the pool object but not
+    its threads, and possibly a held lock: it starts its own."""
+    global _pool, _lock
+    _pool = None
+    _lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
 def _workers() -> ThreadPoolExecutor:
     """One pool for the process, never replaced (a thread may be submitting to it while
     another asks for it); it starts a thread per concurrent task, up to the CPU count."""
