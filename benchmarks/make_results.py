@@ -156,8 +156,9 @@ def _rgb_u8(t: torch.Tensor) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- predictors
 
-def net_predictor(path: Path, max_disp: int | None = None):
-    """Center–right disparity of a checkpoint (its own max disparity unless ``max_disp``)."""
+def net_predictor(path: Path, max_disp: int | None = None, min_width: int | None = None):
+    """Center–right disparity of a checkpoint (its own max disparity unless ``max_disp``;
+    ``min_width``: narrower images upsampled first, online/network.py ``match_many``)."""
     net = load_network(path, "cpu", max_disp=max_disp)
 
     def predict(mv: Multiview) -> np.ndarray:
@@ -165,7 +166,8 @@ def net_predictor(path: Path, max_disp: int | None = None):
         # bf16 autocast as the trainer and daemon run it on CPU (6× faster here; the learner's
         # benchmark measured 0.01 px mean difference to fp32)
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-            d, _ = match(net, item["images"]["center"][None], item["images"]["right"][None], "right")
+            d, _ = match(net, item["images"]["center"][None], item["images"]["right"][None],
+                         "right", min_width=min_width)
         return d[0, 0].float().numpy()
 
     predict.net = net
@@ -310,6 +312,10 @@ def section_sim(ctx) -> dict:
         methods = {}
         if ctx.weights is not None:
             methods["ours (default weights)"] = net_predictor(ctx.weights)
+            if sc.width * 2 <= b.full.width:
+                # the default weights at the scale they were trained at (--min-width)
+                methods[f"ours (default weights, upsampled to {b.full.width} px wide)"] = \
+                    net_predictor(ctx.weights, min_width=b.full.width)
         # The ablation's variants are scored where they were trained (their max disparity fits
         # that scale only: the uncertainty head's weights are shaped by max_disp / 4).
         for label, mode in (("ours, ablation budget (full loss)", "full"),

@@ -24,6 +24,7 @@ basic blocks have the same skip).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import torch
@@ -488,17 +489,55 @@ def pad_to(x: Tensor, k: int) -> tuple[Tensor, tuple[int, int]]:
     return x, (h, w)
 
 
+MAX_UPSCALE = 8
+
+
+def upscale_factor(width: int, min_width: int | None) -> int:
+    """The power of two f ≤ :data:`MAX_UPSCALE` that brings ``width`` px as close to
+    ``min_width`` as it gets without passing it (1 when ``min_width`` is None or already met)."""
+    f = 1
+    while min_width is not None and width * f * 2 <= min_width and f < MAX_UPSCALE:
+        f *= 2
+    return f
+
+
+def _upscaled(net: nn.Module, center: Tensor, sides: dict[str, Tensor],
+              guides: dict[str, Tensor] | None, f: int) -> dict[str, tuple[Tensor, Tensor]]:
+    """match_many on the views upsampled ×f (bilinear; hints nearest, their disparity ×f), the
+    maps brought back by f×f means: disparity / f, log σ − log f (σ is in px too)."""
+    def up(x: Tensor) -> Tensor:
+        return F.interpolate(x, scale_factor=float(f), mode="bilinear", align_corners=False)
+
+    g_up = None
+    if guides:
+        g_up = {}
+        for v, g in guides.items():
+            g = F.interpolate(g, scale_factor=float(f), mode="nearest")
+            g_up[v] = torch.cat([g[:, :1] * f, g[:, 1:]], 1)
+    out = match_many(net, up(center), {v: up(s) for v, s in sides.items()}, g_up)
+    return {v: (F.avg_pool2d(d.float(), f) / f, F.avg_pool2d(s.float(), f) - math.log(f))
+            for v, (d, s) in out.items()}
+
+
 def match_many(
     net: nn.Module, center: Tensor, sides: dict[str, Tensor],
-    guides: dict[str, Tensor] | None = None,
+    guides: dict[str, Tensor] | None = None, min_width: int | None = None,
 ) -> dict[str, tuple[Tensor, Tensor]]:
     """Match ``center`` (B, 3, H, W) against several side views in as few forward passes as
     possible: pairs whose right-frame shapes agree (left+right; top+bottom) share one batch.
     guides: view → (B, 2, H, W) hint [disparity px in that pair's units, valid] in the
     center's frame (:func:`online.guide.pair_guides`); a view without one gets no hint.
+    min_width: upsample images narrower than this by a power of two first
+    (:func:`upscale_factor`) and bring the maps back. The net's features and cost volume are
+    sized for the scale it was trained at: the shipped weights (640×480 sim scenes) score
+    6.0 px EPE on 160×120 sim pairs and 0.19 px on the same pairs upsampled to 640×480
+    (docs/RESULTS.md §3a). None: the images as given.
     Returns view → (disparity (B, 1, H, W) px in that pair's own units, log σ (B, 1, H, W))."""
     if center.ndim != 4 or center.shape[1] != 3:
         raise ValueError(f"expected center (B, 3, H, W), got {tuple(center.shape)}")
+    f = upscale_factor(center.shape[-1], min_width)
+    if f > 1:
+        return _upscaled(net, center, sides, guides, f)
     k = _divisor(net)
     groups: dict[tuple[int, int], list[str]] = {}
     framed: dict[str, tuple[Tensor, Tensor]] = {}
@@ -531,15 +570,17 @@ def match_many(
     return out
 
 
-def match(net: nn.Module, center: Tensor, side: Tensor, view: str) -> tuple[Tensor, Tensor]:
+def match(net: nn.Module, center: Tensor, side: Tensor, view: str,
+          min_width: int | None = None) -> tuple[Tensor, Tensor]:
     """Disparity and log σ of the center view against ``side`` seen from ``view``.
 
     center, side: (B, 3, H, W) in [0, 1], any H, W (padded to the net's divisor, cropped back).
     view: "right" (direct), "left" (mirror both, mirror back), "bottom" (transpose: ≈ right),
     "top" (transpose + mirror: ≈ left). Disparity is ≥ 0 px in the pair's own baseline units:
-    I_c(u) ≈ I_r(u − D), I_c(u) ≈ I_l(u + D), and along rows for bottom/top.
+    I_c(u) ≈ I_r(u − D), I_c(u) ≈ I_l(u + D), and along rows for bottom/top. min_width: see
+    :func:`match_many`.
     """
-    return match_many(net, center, {view: side})[view]
+    return match_many(net, center, {view: side}, min_width=min_width)[view]
 
 
 def count_parameters(net: nn.Module) -> int:
@@ -558,6 +599,7 @@ __all__ = [
     "MultiscopicNet",
     "match",
     "match_many",
+    "upscale_factor",
     "get_preset",
     "with_max_disp",
     "soft_argmin",

@@ -264,11 +264,12 @@ class Trainer:
         return result
 
     @torch.no_grad()
-    def predict(self, images: dict[str, Tensor],
-                guides: dict[str, Tensor] | None = None) -> dict[str, tuple[Tensor, Tensor]]:
+    def predict(self, images: dict[str, Tensor], guides: dict[str, Tensor] | None = None,
+                min_width: int | None = None) -> dict[str, tuple[Tensor, Tensor]]:
         """Eval mode, no grad: side view → (disparity px, log σ), each (B, 1, H, W), for every
         side view in ``images`` (any H, W: padded and cropped back). guides: view → (B, 2, H,
-        W) hints (online/guide.py; used by guided nets when ``cfg.guide``), None = none."""
+        W) hints (online/guide.py; used by guided nets when ``cfg.guide``), None = none.
+        min_width: upsample narrower images first (:func:`online.network.match_many`)."""
         self.net.eval()
         imgs = {v: t.to(self.device).float().contiguous() for v, t in images.items()}
         views = [v for v in imgs if v != "center"]
@@ -277,7 +278,8 @@ class Trainer:
         else:
             guides = None
         with self._autocast():
-            out = match_many(self.net, imgs["center"], {v: imgs[v] for v in views}, guides)
+            out = match_many(self.net, imgs["center"], {v: imgs[v] for v in views}, guides,
+                             min_width=min_width)
         return {v: (d.float(), s.float()) for v, (d, s) in out.items()}
 
     @torch.no_grad()

@@ -163,3 +163,25 @@ def test_infer_with_the_shipped_weights_is_guided_and_beats_its_unguided_self(tm
                      "-o", str(out), "--threads", "1", *extra]) == 0
         epe[label] = disparity_metrics(np.load(out / "disparity.npy"), gt)["epe"]
     assert epe["guided"] < 0.9 * epe["unguided"], epe
+
+
+def test_infer_min_width_upsamples_a_small_camera_to_the_weights_scale(tmp_path):
+    """The shipped weights were trained on 640-px-wide scenes; on a 160×120 image set they fail
+    (the cost volume and feature pools are sized for the training scale). ``--min-width 640``
+    runs the net on the views upsampled ×4 and brings the maps back at 160×120."""
+    mv = sim.SimRig(sim.SimConfig(width=160, height=120, focal_px=140.0, seed=9001,
+                                  supersample=1)).render()
+    paths = {}
+    for v in ("center", "right"):
+        paths[v] = tmp_path / f"{v}.png"
+        cv2.imwrite(str(paths[v]), cv2.cvtColor(mv.images[v], cv2.COLOR_RGB2BGR))
+    gt = np.nan_to_num(mv.gt_disparity.astype(np.float32))
+    epe = {}
+    for label, extra in (("as given", []), ("upsampled", ["--min-width", "640"])):
+        out = tmp_path / label.replace(" ", "_")
+        assert main(["infer", str(paths["center"]), str(paths["right"]), "-o", str(out),
+                     "--threads", "1", "--no-guide", *extra]) == 0
+        d = np.load(out / "disparity.npy")
+        assert d.shape == (120, 160)
+        epe[label] = disparity_metrics(d, gt)["epe"]
+    assert epe["upsampled"] < 0.6 and epe["upsampled"] < 0.25 * epe["as given"], epe

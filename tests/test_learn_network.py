@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from torch import nn
@@ -237,3 +239,50 @@ def test_batchnorm_backward_in_bf16_agrees_with_pytorchs(mode, bn_path):
     for a, b in zip(go, gr, strict=True):
         err = (a.float() - b.float()).abs().max() / b.float().abs().max()
         assert err < 0.01, f"bf16 gradient off by {err:.3%} of its range"
+
+
+def test_upscale_factor_is_the_power_of_two_that_stays_within_min_width():
+    from online.network import MAX_UPSCALE, upscale_factor
+
+    assert upscale_factor(160, 640) == 4
+    assert upscale_factor(161, 640) == 2  # 644 would pass 640
+    assert upscale_factor(320, 640) == 2
+    assert upscale_factor(640, 640) == 1 and upscale_factor(900, 640) == 1
+    assert upscale_factor(100, None) == 1
+    assert upscale_factor(10, 100_000) == MAX_UPSCALE
+
+
+class _ConstantNet(nn.Module):
+    """A stand-in matcher: disparity 8 px and log σ 0 at whatever size it is given, and the
+    size it was given recorded."""
+
+    divisor = 8
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def forward(self, c, r, g=None):
+        self.seen.append((tuple(c.shape[-2:]), None if g is None else g.clone()))
+        b, _, h, w = c.shape
+        return c.new_full((b, 1, h, w), 8.0), c.new_zeros(b, 1, h, w)
+
+
+def test_min_width_runs_the_net_upsampled_and_brings_maps_and_hints_back_in_units():
+    # ×4: the net sees 4× the size; its 8 px are 2 px at the input's scale, σ 4× smaller; a
+    # hint of 1.5 px with density 1 reaches the net as 6 px, density still 1
+    from online.network import match_many
+
+    net = _ConstantNet()
+    c, r = torch.rand(1, 3, 30, 41), torch.rand(1, 3, 30, 41)
+    hint = torch.cat([torch.full((1, 1, 30, 41), 1.5), torch.ones(1, 1, 30, 41)], 1)
+    d, s = match_many(net, c, {"right": r}, {"right": hint}, min_width=170)["right"]
+    (seen_hw, seen_g), = net.seen
+    assert seen_hw[1] >= 164 and seen_hw[0] >= 120  # 41·4 (padded to the divisor)
+    assert torch.allclose(seen_g[0, 0, :120, :164], torch.tensor(6.0))
+    assert torch.allclose(seen_g[0, 1, :120, :164], torch.tensor(1.0))
+    assert d.shape == s.shape == (1, 1, 30, 41)
+    assert torch.allclose(d, torch.tensor(2.0)) and torch.allclose(s, torch.tensor(-math.log(4)))
+    # no min_width: as given
+    d1, _ = match_many(net, c, {"right": r})["right"]
+    assert net.seen[-1][0] == (32, 48) and torch.allclose(d1, torch.tensor(8.0))

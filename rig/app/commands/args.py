@@ -50,6 +50,16 @@ def apply_threads(args) -> None:
         torch.set_num_threads(max(1, int(args.threads)))
 
 
+def add_min_width_arg(p: argparse.ArgumentParser) -> None:
+    """``--min-width N``: upsample images narrower than N px by a power of two before the
+    network (online/network.py ``match_many``)."""
+    p.add_argument("--min-width", type=int, default=None, metavar="PX",
+                   help="upsample images narrower than PX by a power of two (up to 8×) before "
+                        "the network and bring the maps back: the shipped weights were trained "
+                        "on 640-px-wide scenes and fail on much smaller ones (a 160×120 camera: "
+                        "--min-width 640)")
+
+
 def add_guide_arg(p: argparse.ArgumentParser) -> None:
     """``--no-guide``: run a guided net without its hint (the multiscopic SGBM proxy of the
     views, online/guide.py), which saves the two SGBM runs per image set."""

@@ -8,7 +8,7 @@ stdout, JSON to ``--json``.
 
 from __future__ import annotations
 
-from rig.app.commands.args import add_device_arg, add_guide_arg
+from rig.app.commands.args import add_device_arg, add_guide_arg, add_min_width_arg
 
 
 def add_parser(subparsers) -> None:
@@ -27,6 +27,7 @@ def add_parser(subparsers) -> None:
                    help="max disparity (net: the checkpoint's; sgbm: 64)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the results as JSON here")
     add_guide_arg(p)
+    add_min_width_arg(p)
     add_device_arg(p)
     p.set_defaults(func=run)
 

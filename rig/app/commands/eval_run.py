@@ -93,7 +93,7 @@ def run(args) -> int:
                             if v != "center"}).items() if v == side}
             with torch.no_grad():
                 d, _ = match_many(net, c[None].to(device), {side: s[None].to(device)},
-                                  guides)[side]
+                                  guides, min_width=args.min_width)[side]
             pred = d[0, 0].float().cpu().numpy()
         dt = time.perf_counter() - t0
         gt = item["disparity"][0].numpy() * item["scales"].get(side, 1.0)  # own-pair px

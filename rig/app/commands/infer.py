@@ -11,7 +11,7 @@ net (the default weights) also takes the views' multiscopic SGBM proxy as its hi
 
 from __future__ import annotations
 
-from rig.app.commands.args import add_device_arg, add_guide_arg
+from rig.app.commands.args import add_device_arg, add_guide_arg, add_min_width_arg
 
 
 def add_parser(subparsers) -> None:
@@ -26,6 +26,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--checkpoint", default=None, help="default: online/weights/small.pt")
     p.add_argument("--max-disp", type=int, default=None, help="override the checkpoint's")
     add_guide_arg(p)
+    add_min_width_arg(p)
     add_device_arg(p)
     p.set_defaults(func=run)
 

@@ -96,7 +96,7 @@ def run(args) -> int:
                   scene_guides(images, {v: 1.0 for v in images if v != "center"}).items()}
     with torch.no_grad():
         out = match_many(net, t["center"], {v: x for v, x in t.items() if v != "center"},
-                         guides)
+                         guides, min_width=args.min_width)
     disp, log_sigma = fuse_sides({v: out[v] for v in ("right", "left") if v in out})
     d = disp[0, 0].float().cpu().numpy()
     s = log_sigma[0, 0].float().cpu().numpy()
