@@ -162,13 +162,14 @@ def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
 
 
 def predict_reference(trainer, batch: Batch, device=None, guide: bool = False,
-                      pair_only: bool = False,
-                      guide_cfg=None) -> tuple[np.ndarray, np.ndarray]:
+                      pair_only: bool = False, guide_cfg=None,
+                      min_width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Center disparity (B, H, W) px in reference-baseline units and log σ (B, H, W).
     guide: a guided trainer takes each set's multiscopic proxy as its hint (online/guide.py:
     two SGBM runs per set; the evaluations do, the live view where ``finetune.live.guided``).
     pair_only: match the center–reference pair alone (the proxy still uses every view).
-    guide_cfg: the hint's ``online.proxy.ProxyConfig`` (default ``online.guide.GUIDE_PROXY``)."""
+    guide_cfg: the hint's ``online.proxy.ProxyConfig`` (default ``online.guide.GUIDE_PROXY``).
+    min_width: upsample narrower sets first (online/network.py ``match_many``)."""
     import torch
 
     t = to_tensors(batch, device)
@@ -183,7 +184,9 @@ def predict_reference(trainer, batch: Batch, device=None, guide: bool = False,
             batch.images, {v: s for v, s in batch.scales.items() if v != "center"},
             guide_cfg or GUIDE_PROXY).items() if v in images}
     with torch.no_grad():
-        out = trainer.predict(images, guides)
+        # min_width only when set: a predict() wrapped by its caller keeps its old signature
+        out = (trainer.predict(images, guides) if min_width is None
+               else trainer.predict(images, guides, min_width=min_width))
     ref = reference_view(list(out))
     disp, log_sigma = out[ref]
     s = batch.scales[ref].reshape(-1, 1, 1)

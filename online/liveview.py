@@ -68,6 +68,12 @@ class LiveViewConfig:
     # `rigd infer` does. Off by default: the hint costs two SGBM runs per frame on the CPU
     # the trainer shares (see docs/RESULTS.md §1 for what it adds to grab → display).
     guided: bool = False
+    # Upsample the shown pair (after ``scale``) by a power of two until it is as wide as this
+    # before the net, and bring the maps back (online/network.py ``match_many``): for a camera
+    # much smaller than the weights' training scale (640 px wide), which they fail on — a
+    # 160×120 sim pair scores 7.9 px as given, 0.19 px upsampled to 640 (docs/RESULTS.md §3a).
+    # Costs the larger forward: null (off) by default.
+    min_width: int | None = setting(None, (lambda v: v >= 16, "≥ 16 px (or null: off)"))
 
 
 def batch_of(mv: Multiview) -> Batch:
@@ -218,6 +224,7 @@ class LiveView:
         self.last_seq = mv.seq
         batch = batch_of(mv)
         s = self.cfg.scale
+        up = {"min_width": self.cfg.min_width} if self.cfg.min_width is not None else {}
         t0 = time.monotonic()
         with torch.inference_mode():
             if self.cfg.guided:  # the hint from every view, the net on the shown pair only
@@ -228,10 +235,10 @@ class LiveView:
                 hint_cfg = replace(GUIDE_PROXY, max_disp=max(16, GUIDE_PROXY.max_disp // s))
                 pred, log_sigma = predict_reference(self.model, downscale(batch, s),
                                                     self.device, guide=True, pair_only=True,
-                                                    guide_cfg=hint_cfg)
+                                                    guide_cfg=hint_cfg, **up)
             else:
                 pred, log_sigma = predict_reference(
-                    self.model, downscale(reference_pair(batch), s), self.device)
+                    self.model, downscale(reference_pair(batch), s), self.device, **up)
         self.infer_times.append(time.monotonic() - t0)
         disp, sig = pred[0] * s, log_sigma[0]  # disparity in px of the working size
         self.last_grab_ns = grab_ns(mv)

@@ -52,6 +52,13 @@ def test_out_of_range():
     assert "cameras.left.buffer_size" in _err({"cameras": {"left": {"buffer_size": 50}}})
 
 
+def test_live_min_width_is_off_by_default_and_checked():
+    assert parse_rig({}).finetune.live.min_width is None
+    assert parse_rig({"finetune": {"live": {"min_width": 640}}}).finetune.live.min_width == 640
+    assert _err({"finetune": {"live": {"min_width": 8}}}).startswith(
+        "finetune.live.min_width: expected ≥ 16 px")
+
+
 def test_unknown_key_did_you_mean():
     assert _err({"kidn": "sim"}) == "kidn: unknown key (did you mean 'kind'?)"
     assert "rail.stops_mn: unknown key (did you mean 'stops_mm'?)" == _err(

@@ -187,6 +187,31 @@ def test_only_the_reference_pair_is_matched_and_its_disparity_is_in_working_size
     np.testing.assert_allclose(frames[0].disparity, low * 2, rtol=1e-6)
 
 
+def test_min_width_reaches_the_net_and_the_map_keeps_the_shown_size():
+    """``finetune.live.min_width``: the shown pair goes to the net with it (upsampled there,
+    online/network.py), and the map comes back at the inference size, in working-size px."""
+    sets = SimSets(seed=13)
+    model = _trainer()
+    calls: list = []
+    real = model.predict
+
+    def predict(images, guides=None, **kw):
+        calls.append((tuple(images["center"].shape[-2:]), kw))
+        return real(images, guides, **kw)
+
+    model.predict = predict
+    frames: list = []
+    live = LiveView(LiveViewConfig(scale=2, min_width=640), sets, model, rate_hz=0.0,
+                    on_frame=frames.append)
+    mv = sets()
+    live.show(mv)
+    ((hw, kw),) = calls
+    assert kw == {"min_width": 640}
+    h, w = mv.images["center"].shape[:2]
+    assert hw == (h // 2, w // 2) and frames[0].disparity.shape == hw
+    assert np.isfinite(frames[0].disparity).all()
+
+
 def test_the_sim_examples_live_scale_keeps_the_default_weights_disparity_usable():
     # at scale 4 the shipped weights were off by ~56 px on the 640×480 sim (its area-downscaled
     # texture is finer per pixel than anything they were trained on): the viewer drew noise

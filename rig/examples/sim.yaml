@@ -21,7 +21,9 @@ finetune:            # the learner's own configs: online.trainer.TrainConfig, Lo
   # scale 4 (160×120) the default weights are off by ~56 px on the area-downscaled sim (its
   # texture is 4× finer per pixel than anything they were trained on), at 2 by 2.8, at 1 by 1.2
   # guided: true hints the live net with each set's multiscopic proxy, as `rigd infer` does
-  # (EPE 6.2 → 0.59 px here, grab → display +0.1 s on a CPU that also trains; README, Depth)
+  # (EPE 6.2 → 0.59 px here, grab → display +0.1 s on a CPU that also trains; README, Depth);
+  # min_width: 640 runs the shown pair upsampled to the weights' training width (for a camera
+  # much smaller than 640 px; it costs the larger forward, so not here)
   live: {scale: 2}
 rerun:
   sink: save
