@@ -217,8 +217,8 @@ class _PhotometricNative(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g: Tensor):
         (grad,) = ctx.saved_tensors
-        # in place: the saved gradient is this node's own and the graph is not kept
-        return grad.mul_(g), None, None
+        # not in place: with retain_graph a second backward must see the saved gradient as is
+        return grad * g, None, None
 
 
 # ---------------------------------------------------------------------------------------------

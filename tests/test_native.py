@@ -188,3 +188,12 @@ def test_the_build_is_cached_and_a_missing_compiler_falls_back(tmp_path):
     # a cache folder that cannot be created (a service's read-only home): the PyTorch loss
     (tmp_path / "a-file").write_text("")
     assert _child(RIGD_CACHE=str(tmp_path / "a-file" / "rigd")) == "kernel False grad True"
+
+
+@needs_cc
+def test_a_retained_graph_gives_the_same_gradient_twice():
+    x, y = _pair((1, 3, 20, 24), 2, seed=9)
+    loss = 3.0 * photometric_loss(x, y, 5)
+    (g1,) = torch.autograd.grad(loss, x, retain_graph=True)
+    (g2,) = torch.autograd.grad(loss, x)
+    assert torch.equal(g1, g2) and float(g1.abs().max()) > 0
