@@ -184,9 +184,7 @@ def predict_reference(trainer, batch: Batch, device=None, guide: bool = False,
             batch.images, {v: s for v, s in batch.scales.items() if v != "center"},
             guide_cfg or GUIDE_PROXY).items() if v in images}
     with torch.no_grad():
-        # min_width only when set: a predict() wrapped by its caller keeps its old signature
-        out = (trainer.predict(images, guides) if min_width is None
-               else trainer.predict(images, guides, min_width=min_width))
+        out = trainer.predict(images, guides, min_width=min_width)
     ref = reference_view(list(out))
     disp, log_sigma = out[ref]
     s = batch.scales[ref].reshape(-1, 1, 1)

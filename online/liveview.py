@@ -224,7 +224,6 @@ class LiveView:
         self.last_seq = mv.seq
         batch = batch_of(mv)
         s = self.cfg.scale
-        up = {"min_width": self.cfg.min_width} if self.cfg.min_width is not None else {}
         t0 = time.monotonic()
         with torch.inference_mode():
             if self.cfg.guided:  # the hint from every view, the net on the shown pair only
@@ -235,10 +234,12 @@ class LiveView:
                 hint_cfg = replace(GUIDE_PROXY, max_disp=max(16, GUIDE_PROXY.max_disp // s))
                 pred, log_sigma = predict_reference(self.model, downscale(batch, s),
                                                     self.device, guide=True, pair_only=True,
-                                                    guide_cfg=hint_cfg, **up)
+                                                    guide_cfg=hint_cfg,
+                                                    min_width=self.cfg.min_width)
             else:
                 pred, log_sigma = predict_reference(
-                    self.model, downscale(reference_pair(batch), s), self.device, **up)
+                    self.model, downscale(reference_pair(batch), s), self.device,
+                    min_width=self.cfg.min_width)
         self.infer_times.append(time.monotonic() - t0)
         disp, sig = pred[0] * s, log_sigma[0]  # disparity in px of the working size
         self.last_grab_ns = grab_ns(mv)

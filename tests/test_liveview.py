@@ -173,8 +173,8 @@ def test_only_the_reference_pair_is_matched_and_its_disparity_is_in_working_size
     seen: list = []
     real = model.predict
 
-    def predict(images, guides=None):
-        out = real(images, guides)
+    def predict(images, guides=None, min_width=None):
+        out = real(images, guides, min_width)
         seen.append((set(images), out["right"][0][0, 0].numpy().copy()))
         return out
 
@@ -259,9 +259,9 @@ def test_a_guided_live_view_hints_the_shown_pair_from_every_view_and_is_closer_t
     seen: list = []
     real = model.predict
 
-    def predict(images, guides=None):
+    def predict(images, guides=None, min_width=None):
         seen.append((set(images), None if guides is None else set(guides)))
-        return real(images, guides)
+        return real(images, guides, min_width)
 
     model.predict = predict
     got: dict[bool, list] = {False: [], True: []}
