@@ -154,7 +154,7 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
     "gate_none" (of pixels × pairs, averaged over levels; no gradient)."""
     if "center" not in images:
         raise ValueError(f"images: expected a 'center' view, got {sorted(images)}")
-    levels = {}
+    by_level = {}
     h, w = images["center"].shape[-2:]
     # finest level first, each pooled from the finest one already pooled that divides it
     # (the mean of block means is the block mean: 2 → 4 → 8 reads the full-resolution maps
@@ -174,8 +174,8 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
             pooled[p] = (im, out)
         if p > 1:
             out = {k: (d / p, s) for k, (d, s) in out.items()}
-        levels[p] = _loss_at_level(im, out, scales, cfg)
-    levels = [levels[p] for p in cfg.levels(step)]  # the configured order (stack, mean)
+        by_level[p] = _loss_at_level(im, out, scales, cfg)
+    levels = [by_level[p] for p in cfg.levels(step)]  # the configured order (stack, mean)
     terms = levels[0] if len(levels) == 1 else {
         k: torch.stack([lv[k] for lv in levels]).mean() for k in levels[0]}
     if cfg.w_proxy > 0 and proxy is not None:

@@ -221,6 +221,16 @@ def batchnorm_applies(x: Tensor) -> bool:
             and x.shape[0] > 1 and kernel("rigd_bn_stats") is not None)
 
 
+def _lane_ranges(n: int) -> list[int]:
+    """[0, …, n] cut into one range per thread at multiples of LANES (each range's lanes then
+    start at lane 0, as batchnorm.c requires)."""
+    return split(n, _threads(n // LANES), LANES)
+
+
+def _is_bf16(x: Tensor) -> int:
+    return int(x.dtype == torch.bfloat16)
+
+
 def _lanes(v: Tensor) -> Tensor:
     """A per-channel (C,) vector as the kernel's per-lane float32 (LANES,) vector."""
     return v.detach().float().repeat(LANES // v.shape[0]).contiguous()
@@ -229,7 +239,7 @@ def _lanes(v: Tensor) -> Tensor:
 def _lane_sums(fn, arrays: int, n: int) -> list[Tensor]:
     """Run a per-lane reduction fn(k, i0, i1, *out_ptrs) over [0, n) on the threads; the
     per-thread (LANES,) float64 partial sums, added."""
-    bounds = split(n, _threads(n // LANES), LANES)
+    bounds = _lane_ranges(n)
     outs = [torch.zeros(len(bounds) - 1, LANES, dtype=torch.float64) for _ in range(arrays)]
     parallel(lambda k, i0, i1: fn(i0, i1, *(o[k].data_ptr() for o in outs)), bounds)
     return [o.sum(0) for o in outs]
@@ -244,7 +254,7 @@ def batchnorm_forward(x: Tensor, weight: Tensor, bias: Tensor, eps: float,
     """Training-mode batch norm (+ ReLU) of rows x (M, C) over M: y (M, C) in x's dtype, and
     the batch mean, 1/√(var + eps) and unbiased variance (C,) float32."""
     m, c = x.shape
-    n, bf = m * c, int(x.dtype == torch.bfloat16)
+    n, bf = m * c, _is_bf16(x)
     stats = kernel("rigd_bn_stats")
     s, q = _lane_sums(lambda i0, i1, ps, pq: stats(x.data_ptr(), bf, i0, i1, ps, pq), 2, n)
     mean = _fold(s, c) / m
@@ -259,20 +269,20 @@ def batchnorm_forward(x: Tensor, weight: Tensor, bias: Tensor, eps: float,
 
 def affine_forward(x: Tensor, scale: Tensor, shift: Tensor, relu: bool) -> Tensor:
     """y = x·scale + shift per channel (+ ReLU), rows x (M, C), y in x's dtype."""
-    n, bf = x.numel(), int(x.dtype == torch.bfloat16)
+    n, bf = x.numel(), _is_bf16(x)
     y = torch.empty_like(x)
     fwd = kernel("rigd_bn_forward")
     sc, sh = _lanes(scale), _lanes(shift)
     parallel(lambda _, i0, i1: fwd(x.data_ptr(), y.data_ptr(), bf, i0, i1, sc.data_ptr(),
                                    sh.data_ptr(), int(relu)),
-             split(n, _threads(n // LANES), LANES))
+             _lane_ranges(n))
     return y
 
 
 def _grad_sums(x: Tensor, gy: Tensor, y: Tensor | None, mean: Tensor) -> tuple[Tensor, Tensor]:
     """Σg and Σg·(x − mean) per channel (C,) float32, g = gy masked by y > 0 (y given)."""
     m, c = x.shape
-    bf = int(x.dtype == torch.bfloat16)
+    bf = _is_bf16(x)
     mean_l = _lanes(mean)
     yp = y.data_ptr() if y is not None else None
     sums = kernel("rigd_bn_backward_sums")
@@ -284,7 +294,7 @@ def _grad_sums(x: Tensor, gy: Tensor, y: Tensor | None, mean: Tensor) -> tuple[T
 def _grad_input(x: Tensor, gy: Tensor, y: Tensor | None, mean: Tensor, a: Tensor,
                 shift: Tensor, slope: Tensor) -> Tensor:
     """a·g − shift − (x − mean)·slope per channel, g as in :func:`_grad_sums`."""
-    n, bf = x.numel(), int(x.dtype == torch.bfloat16)
+    n, bf = x.numel(), _is_bf16(x)
     mean_l, a_l, shift_l, slope_l = (_lanes(v) for v in (mean, a, shift, slope))
     yp = y.data_ptr() if y is not None else None
     gx = torch.empty_like(x)
@@ -292,7 +302,7 @@ def _grad_input(x: Tensor, gy: Tensor, y: Tensor | None, mean: Tensor, a: Tensor
     parallel(lambda _, i0, i1: dx(x.data_ptr(), gy.data_ptr(), yp, gx.data_ptr(), bf, i0, i1,
                                   mean_l.data_ptr(), a_l.data_ptr(), shift_l.data_ptr(),
                                   slope_l.data_ptr()),
-             split(n, _threads(n // LANES), LANES))
+             _lane_ranges(n))
     return gx
 
 
