@@ -1,4 +1,5 @@
-"""``rigd eval``: disparity metrics of a checkpoint or of StereoSGBM on scenes with ground truth.
+"""``rigd eval``: disparity metrics of a checkpoint, of StereoSGBM or of the no-network
+multiscopic baseline (``--method proxy``, online/baseline.py) on scenes with ground truth.
 
 The center–reference pair (center–right when there is a right view) is matched at full
 resolution, as the paper evaluates; metrics per scene, then the per-scene mean. Table on
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from online.baseline import proxy_baseline
 from online.checkpoint import load_network, resolve_checkpoint
 from online.data import SceneDataset
 from online.guide import scene_guides
@@ -53,7 +55,7 @@ def format_table(rows: list[tuple[str, dict]], mean: dict) -> str:
 
 def run(args) -> int:
     apply_threads(args)
-    method = "sgbm" if args.method == "sgbm" else "net"
+    method = args.method if args.method in ("sgbm", "proxy") else "net"
     if args.json:
         check_output_file(args.json, "--json")  # before the evaluation, not after it
     scenes, bad = good_scenes(args.data)  # bad ones skipped with a counted warning
@@ -83,6 +85,12 @@ def run(args) -> int:
                             f"than its max disparity {max_disp}; pass a smaller --max-disp")
         if method == "sgbm":
             pred = sgbm_disparity(_to_rgb_u8(c), _to_rgb_u8(s), max_disp)
+        elif method == "proxy":  # reference px → the pair's own px, as the ground truth below
+            views = {v: _to_rgb_u8(x) for v, x in item["images"].items()
+                     if v in ("left", "center", "right")}
+            ref, _ = proxy_baseline(views, {v: float(item["scales"].get(v, 1.0)) for v in views
+                                            if v != "center"}, max_disp)
+            pred = ref * float(item["scales"].get(side, 1.0))
         else:
             guides = None
             if args.guide and net.guided:  # the scene's own proxy as the hint (guide.py)
@@ -109,6 +117,8 @@ def run(args) -> int:
     mean["time_s"] = float(np.mean([m["time_s"] for _, m in rows]))
     guided = method == "net" and args.guide and net.guided
     print(f"method {method}" + (" guided by the multiscopic SGBM proxy" if guided else "")
+          + (" (multiscopic SGBM proxy + background fill, no network)"
+             if method == "proxy" else "")
           + (f"  checkpoint {ckpt}" if ckpt else "") + f"  max disp {max_disp}")
     print(format_table(rows, mean))
     if bad:
