@@ -23,6 +23,15 @@ def shared_data_dir() -> Path | None:
     return None
 
 
+def eval_data_dir() -> Path | None:
+    """The held-out real sets brought in beside the shared data (KITTI 2012 frames, ...;
+    docs/RESULTS.md §0, online/weights/README.md): ``$RIGD_EVAL_DATA`` if it is a folder,
+    else None (the caller skips those sets). Like every scene under the shared data, they are
+    evaluation-only: no training run reads them."""
+    env = os.environ.get("RIGD_EVAL_DATA")
+    return Path(env) if env and Path(env).is_dir() else None
+
+
 def time_it(fn: Callable[[], object], repeat: int, warmup: int = 1) -> dict[str, float]:
     """Median / min / mean seconds of ``repeat`` calls after ``warmup`` calls."""
     for _ in range(warmup):

@@ -68,10 +68,16 @@ def sim_scenes(n: int, width: int, height: int, focal: float, seed: int,
     return out
 
 
-def real_triplets(step: int) -> list[ProxiedScene]:
-    """The shared Middlebury triplets (views ``step`` apart); GT kept for validation only."""
+def real_triplets(step: int, read_eval_data: bool = False) -> list[ProxiedScene]:
+    """The shared Middlebury triplets (views ``step`` apart); GT kept for validation only.
+
+    Every scene under the shared data is evaluation-only (docs/RESULTS.md §0): without
+    ``read_eval_data`` (``--read-eval-data``, which contaminates every held-out figure on
+    them) this reads nothing and returns []."""
     from capture.datasets import load_middlebury, middlebury_scenes
 
+    if not read_eval_data:
+        return []
     root = shared_data_dir()
     if root is None:
         return []
@@ -136,6 +142,11 @@ def main(argv=None) -> int:
                     help="TrainConfig.trainable: refine = the refinement and guided stages "
                          "alone; guide = the guided stage alone (the unguided net unchanged)")
     ap.add_argument("--real-from", type=int, default=0, help="first step of --real-fraction")
+    ap.add_argument("--read-eval-data", action="store_true",
+                    help="CONTAMINATES THE EVALUATION: also train (self-supervised) and validate "
+                         "on the shared Middlebury triplets, which are evaluation-only "
+                         "(docs/RESULTS.md §0); the held-out figures on them then mean nothing. "
+                         "Off: no real triplets, --real-fraction has no effect")
     ap.add_argument("--schedule-from", type=int, default=0,
                     help="step where the warm-up + cosine schedule starts (the --init weights' "
                          "step for a continuation run; repeat it with --resume)")
@@ -155,7 +166,10 @@ def main(argv=None) -> int:
     print(f"start at step {trainer.step_count}", flush=True)
 
     t0 = time.monotonic()
-    real1, real2 = real_triplets(1), real_triplets(2)
+    real1, real2 = real_triplets(1, args.read_eval_data), real_triplets(2, args.read_eval_data)
+    if args.read_eval_data:
+        print("WARNING --read-eval-data: training on the evaluation-only shared Middlebury "
+              "scenes; this run's held-out figures on them are contaminated", flush=True)
     val_sim = sim_scenes(6, 640, 480, 560.0, seed=777, hard=False)
     # a continuation run that starts in stage 2 never draws from stage 1
     stage1 = (sim_scenes(300, 320, 240, 280.0, seed=3, hard=False) + real1

@@ -1,4 +1,4 @@
-"""Real multi-view benchmark sets (Middlebury 2001/2003, KITTI 2015) as Multiviews.
+"""Real multi-view benchmark sets (Middlebury 2001/2003, KITTI 2015 and 2012) as Multiviews.
 
 The Middlebury multi-view sets are rectified, collinear and equally spaced, numbered left to
 right: a pixel at x in a reference view appears at x − d·k in the view k steps to its right.
@@ -125,28 +125,44 @@ def middlebury_scenes(data_root: str | Path) -> list[Path]:
     return out
 
 
-def kitti_frames(data_root: str | Path) -> list[Path]:
-    """The KITTI 2015 left images (``training/image_2/*_10.png``) under the shared data root
-    that have a right image and ground truth."""
-    d = Path(data_root) / "kitti2015" / "training"
+#: KITTI folder layouts under ``<set>/training``: left colour, right colour, ground truth
+#: (16-bit, value / 256 px, 0 = unknown, occluded pixels included) of the left view.
+KITTI_LAYOUTS = {
+    "kitti2015": ("image_2", "image_3", "disp_occ_0"),
+    "kitti2012": ("colored_0", "colored_1", "disp_occ"),
+}
+
+
+def kitti_frames(data_root: str | Path, set_name: str = "kitti2015") -> list[Path]:
+    """The KITTI left images (``<set_name>/training/<left>/*_10.png``, KITTI_LAYOUTS) under a
+    data root that have a right image and ground truth."""
+    left, right, gt = KITTI_LAYOUTS[set_name]
+    d = Path(data_root) / set_name / "training"
     if not d.is_dir():
         return []
-    return sorted(p for p in (d / "image_2").glob("*_10.png")
-                  if (d / "image_3" / p.name).is_file() and (d / "disp_occ_0" / p.name).is_file())
+    return sorted(p for p in (d / left).glob("*_10.png")
+                  if (d / right / p.name).is_file() and (d / gt / p.name).is_file())
 
 
 def load_kitti(left_path: str | Path, scale: float = 1.0) -> Multiview:
-    """One KITTI 2015 stereo pair as a two-view Multiview: the left camera is the reference
-    (``center``), the right one ``right``; ground truth from ``disp_occ_0`` (16-bit, value/256
+    """One KITTI 2015 or 2012 stereo pair (the layout from the left image's folder name,
+    KITTI_LAYOUTS) as a two-view Multiview: the left camera is the reference (``center``), the
+    right one ``right``; ground truth from ``disp_occ_0`` / ``disp_occ`` (16-bit, value/256
     px, 0 = unknown), all resized by ``scale`` (disparities scaled with the width; unknown
     pixels stay unknown: nearest-neighbour for the ground truth)."""
     left_path = Path(left_path)
     root = left_path.parent.parent
-    raw = cv2.imread(str(root / "disp_occ_0" / left_path.name), cv2.IMREAD_UNCHANGED)
+    layout = {v[0]: (k, v) for k, v in KITTI_LAYOUTS.items()}.get(left_path.parent.name)
+    if layout is None:
+        raise DataError(f"{str(left_path)!r}: expected a KITTI left image in one of the folders "
+                        f"{sorted(v[0] for v in KITTI_LAYOUTS.values())}, found it in "
+                        f"{left_path.parent.name!r}")
+    set_name, (_, right_dir, gt_dir) = layout
+    raw = cv2.imread(str(root / gt_dir / left_path.name), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DataError(f"KITTI ground truth for {str(left_path)!r} is missing or unreadable")
     gt = raw.astype(np.float32) / 256.0
-    images = {"center": _imread_rgb(left_path), "right": _imread_rgb(root / "image_3" / left_path.name)}
+    images = {"center": _imread_rgb(left_path), "right": _imread_rgb(root / right_dir / left_path.name)}
     if scale != 1.0:
         h, w = gt.shape
         size = (int(round(w * scale)), int(round(h * scale)))
@@ -160,5 +176,5 @@ def load_kitti(left_path: str | Path, scale: float = 1.0) -> Multiview:
         rectified=True,
         gt_disparity=gt,
         occlusion={},
-        extra={"dataset": "kitti2015", "scene": left_path.stem, "scale": scale},
+        extra={"dataset": set_name, "scene": left_path.stem, "scale": scale},
     )

@@ -48,6 +48,10 @@ def add_parser(sub) -> None:
                    "(as `rigd capture` does; dropped, not waited for, when the disk is slow)")
     add_device_arg(p, threads=False)
     p.add_argument("--summary-json", metavar="FILE", help="also write the final summary as JSON")
+    p.add_argument("--holdout-every", type=int, default=None, metavar="N",
+                   help="hold every N-th scene back from training to guard it (the collapse "
+                        "guard, and with --data the roll-back at the end; default 8; a --data "
+                        "folder of fewer than 2·N scenes trains on all and has no guard)")
     p.set_defaults(func=run)
 
 
@@ -87,6 +91,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--steps: expected a positive number of steps, got {args.steps}")
     if args.duration is not None and args.duration <= 0:
         raise ConfigError(f"--duration: expected a positive number of seconds, got {args.duration}")
+    if args.holdout_every is not None and args.holdout_every < 2:
+        raise ConfigError(f"--holdout-every: expected a period of at least 2 scenes, got "
+                          f"{args.holdout_every}")
     cfg = load_rig(args.rig)
     stream = stream_config(args.rerun, cfg)
     preflight(args, cfg, stream)
@@ -99,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration, data_dir=args.data, record_dir=args.record, stream=stream,
         device=args.device,
     )
+    if args.holdout_every is not None:
+        opts = replace(opts, holdout_every=args.holdout_every)
     daemon = Daemon(cfg, opts)
     with GracefulStop() as stop:
         status = daemon.run(stop.event)

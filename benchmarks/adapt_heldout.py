@@ -1,0 +1,139 @@
+"""Adaptation where it matters (issue 22, item 6): ``rigd finetune --data`` on a held-out set the
+weights never saw, then the same set scored unguided and guided, before and after.
+
+1. the set's scenes are written as a ``rigd capture`` folder **without** their ground truth
+   (WORK/scenes: the fine-tuning cannot read what it is scored on);
+2. ``rigd finetune --data WORK/scenes --steps N --holdout-every K`` runs in this process (the
+   command itself, not a re-implementation): every K-th scene held back, the collapse guard on
+   them every 25 steps and the roll-back to the start weights at the end when the held-back
+   photometric loss rose;
+3. the start weights and the run's ``latest.pt`` are scored on every scene of the set with
+   ground truth (benchmarks/heldout_eval.py: StereoSGBM, proxy + row fill, unguided, guided).
+
+The issue's bar: the unguided Bad-2 falls by ≥ 30 %, the guided Bad-2 does not rise.
+
+    python -m benchmarks.adapt_heldout --set middlebury --work /tmp/rigd-adapt-mb \\
+        [--steps 200] [--checkpoint C] [--holdout-every 4] [--out docs/results/adapt_heldout.json]
+
+Sets: ``middlebury`` (the nine shared triplets; 9 scenes with --holdout-every 4: two held back),
+``kitti2015`` (the shared frames), ``kitti2012`` ($RIGD_EVAL_DATA) — the KITTI sets have three
+frames, too few for a held-back scene, so their runs have no guard. About 2 s per step on one
+core of the development machine: run it in the background (nohup) for 200 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from benchmarks.common import eval_data_dir, shared_data_dir
+from benchmarks.depth_results import middlebury_set
+from benchmarks.heldout_eval import evaluate_set, kitti_set, table_all
+from capture.multiview import Multiview
+from online.checkpoint import DEFAULT_WEIGHTS
+from rig.errors import DataError
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def load_set(key: str) -> tuple[str, list[Multiview]]:
+    """(name, scenes with ground truth) of one held-out set; DataError when its data is absent."""
+    shared, extra = shared_data_dir(), eval_data_dir()
+    if key == "middlebury" and shared is not None:
+        return "Middlebury triplets (shared)", middlebury_set(shared)
+    if key == "kitti2015" and shared is not None:
+        return "KITTI 2015 (shared, half size)", kitti_set(shared, "kitti2015")
+    if key == "kitti2012" and extra is not None:
+        return "KITTI 2012 (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2012")
+    where = "$RIGD_EVAL_DATA" if key == "kitti2012" else "../shared/data or $RIGD_DATA"
+    raise DataError(f"--set {key}: its data is not here; expected it under {where}")
+
+
+def export_scenes(scenes: list[Multiview], out: Path) -> int:
+    """Write ``scenes`` to ``out`` as a scene folder without ground truth; returns the count."""
+    from capture.recorder import SceneWriter
+
+    w = SceneWriter(out)
+    for i, mv in enumerate(scenes):
+        w.write(replace(mv, gt_disparity=None, occlusion={}, seq=i))
+    return w.written
+
+
+def finetune(scenes_dir: Path, ckpt_dir: Path, steps: int, start: Path, holdout_every: int,
+             summary: Path) -> dict:
+    """``rigd finetune --data`` in this process; returns its summary (the ``--summary-json``)."""
+    from rig.app.cli import main
+
+    argv = ["finetune", "--data", str(scenes_dir), "--steps", str(steps), "--checkpoint",
+            str(start), "--checkpoint-dir", str(ckpt_dir), "--rerun", "none",
+            "--holdout-every", str(holdout_every), "--summary-json", str(summary)]
+    print("rigd " + " ".join(argv), flush=True)
+    status = main(argv)
+    if status != 0:
+        raise DataError(f"rigd finetune --data {scenes_dir} exited with status {status}; see its "
+                        "log above")
+    return json.loads(summary.read_text())
+
+
+def criteria(res: dict) -> list[str]:
+    """The issue's two lines: unguided Bad-2 −30 % or better, guided Bad-2 not raised."""
+    m = res["methods"]
+    out = []
+    b0, b1 = m["start"]["mean"]["all_bad2"], m["adapted"]["mean"]["all_bad2"]
+    change = (b1 - b0) / b0 * 100 if b0 > 0 else float("nan")
+    out.append(f"unguided Bad-2 {b0:.2f} → {b1:.2f} % ({change:+.0f} %; the bar: −30 % or "
+               f"better): {'met' if change <= -30 else 'not met'}")
+    if "start_guided" in m and "adapted_guided" in m:
+        g0, g1 = m["start_guided"]["mean"]["all_bad2"], m["adapted_guided"]["mean"]["all_bad2"]
+        out.append(f"guided Bad-2 {g0:.2f} → {g1:.2f} % (the bar: not raised): "
+                   f"{'met' if g1 <= g0 else 'not met'}")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--set", choices=("middlebury", "kitti2015", "kitti2012"), default="middlebury")
+    ap.add_argument("--work", required=True, help="a new folder outside the repository")
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--checkpoint", default=str(DEFAULT_WEIGHTS), help="the start weights")
+    ap.add_argument("--holdout-every", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the scoring")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "adapt_heldout.json"))
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    work = Path(args.work)
+    if (work / "ckpt" / "latest.pt").exists() or (work / "scenes").exists():
+        raise SystemExit(f"--work {work}: holds an earlier run (scenes/ or ckpt/latest.pt); "
+                         "choose a new folder")
+    name, scenes = load_set(args.set)
+    n = export_scenes(scenes, work / "scenes")
+    print(f"{name}: {n} scenes written to {work / 'scenes'} without ground truth", flush=True)
+    t0 = time.monotonic()
+    summary = finetune(work / "scenes", work / "ckpt", args.steps, Path(args.checkpoint),
+                       args.holdout_every, work / "summary.json")
+    t_ft = time.monotonic() - t0
+    res = evaluate_set(name, scenes, {"start": Path(args.checkpoint),
+                                      "adapted": work / "ckpt" / "latest.pt"})
+    out = {"set": args.set, "steps": args.steps, "holdout_every": args.holdout_every,
+           "start_weights": args.checkpoint, "finetune_s": t_ft, "finetune_summary": summary,
+           "result": res, "criteria": criteria(res), "date": time.strftime("%Y-%m-%d %H:%M")}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=1, default=float))
+    print(table_all([res]))
+    hb = summary.get("heldback_loss") or {}
+    print(f"held-back photometric loss {hb.get('before', float('nan')):.4f} → "
+          f"{hb.get('after', float('nan')):.4f}; rolled back at the end: "
+          f"{bool(summary.get('rolled_back_at_end'))}; {summary.get('steps_run')} steps in "
+          f"{t_ft:.0f} s")
+    print("\n".join(out["criteria"]))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

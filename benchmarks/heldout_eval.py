@@ -1,0 +1,254 @@
+"""The yardstick: every method on real scenes that no training run reads (docs/RESULTS.md §0,
+"The evaluation split"), and where the guided stage's own estimate stands against the row fill.
+
+Sets (each skipped when its data is absent): the shared Middlebury triplets (views one step
+apart, ``../shared/data`` or ``$RIGD_DATA``), the shared KITTI 2015 frames and the KITTI 2012
+frames of ``$RIGD_EVAL_DATA`` (two views each, half size). Methods, all center→right:
+
+- ``sgbm``: OpenCV StereoSGBM, invalid pixels background-filled (what a user runs instead);
+- ``proxy_fill``: no network — the guided stage's hint (the multiscopic proxy, GUIDE_PROXY; on
+  a pair SGBM's left–right check alone) with its holes filled by the row's background
+  (online/baseline.py, ``rigd eval --method proxy``);
+- ``net``: the weights unguided; ``guided``: the weights with the hint (the guided stage).
+
+Per set: EPE px, Bad-1 and Bad-2 % over every pixel with ground truth (per-scene means). Then
+**the hint's holes** (pixels with ground truth where the hint has no value: occlusions,
+textureless areas, SGBM's blank border): the row fill of the hint against the guided output
+(there: the net's map re-anchored to the hints around it and capped at the fill + 1 px) and the
+unguided net, over all hole pixels and split into occluded (in a side view) / low texture /
+other. The guided stage keeps its place only where its holes beat the row fill.
+
+    python -m benchmarks.heldout_eval --threads 1 [--checkpoint C ...] [--out docs/results/heldout.json]
+
+``--checkpoint`` adds the ``net`` and ``guided`` rows of other weights (labelled by file name)
+beside the shipped ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from benchmarks.common import eval_data_dir, shared_data_dir
+from benchmarks.depth_results import (
+    _occluded,
+    middlebury_set,
+    net_predict,
+    proxied,
+    sgbm_predict,
+    trainer_from,
+)
+from capture.multiview import Multiview
+from online.adapt import ProxiedScene
+from online.baseline import fill_holes
+from online.checkpoint import DEFAULT_WEIGHTS
+from online.guide import GUIDE_PROXY
+from online.metrics import disparity_metrics
+from online.regions import region_masks
+from rig.malloc import keep_freed_memory
+
+ROOT = Path(__file__).resolve().parent.parent
+KEYS = ("epe", "bad1", "bad2")
+HOLE_PARTS = ("holes", "holes_occluded", "holes_low_texture", "holes_other")
+
+
+# ------------------------------------------------------------------------------- sets
+
+def kitti_set(root: Path, set_name: str, n: int = 0, scale: float = 0.5) -> list[Multiview]:
+    """The KITTI frames of ``root/<set_name>`` (capture.datasets.KITTI_LAYOUTS) at ``scale``."""
+    from capture.datasets import kitti_frames, load_kitti
+
+    frames = kitti_frames(root, set_name)
+    return [load_kitti(f, scale) for f in (frames[:n] if n else frames)]
+
+
+def heldout_sets(quick: bool = False) -> list[tuple[str, list[Multiview]]]:
+    """(name, scenes) of every held-out set whose data is here; ``quick``: two scenes each."""
+    n = 2 if quick else 0
+    out = []
+    shared = shared_data_dir()
+    if shared is not None:
+        out.append(("Middlebury triplets (shared)", middlebury_set(shared, n)))
+        out.append(("KITTI 2015 (shared, half size)", kitti_set(shared, "kitti2015", n)))
+    extra = eval_data_dir()
+    if extra is not None:
+        out.append(("KITTI 2012 (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2012", n)))
+    return [(name, scenes) for name, scenes in out if scenes]
+
+
+# ------------------------------------------------------------------------------- scoring
+
+def _masks(mv: Multiview, hint: ProxiedScene, gt: np.ndarray) -> dict[str, np.ndarray]:
+    """"all" (ground truth known) and the hint's holes, whole and split by region type."""
+    known = np.isfinite(gt) & (gt > 0)
+    holes = known & ~hint.keep
+    reg = region_masks(mv.images["center"], gt, _occluded(mv))
+    occ, low = holes & reg["occluded"], holes & reg["low_texture"]
+    return {"all": known, "holes": holes, "holes_occluded": occ, "holes_low_texture": low,
+            "holes_other": holes & ~occ & ~low}
+
+
+def _score(pred: np.ndarray, gt: np.ndarray, masks: dict[str, np.ndarray]) -> dict[str, float]:
+    out = {}
+    for part, m in masks.items():
+        met = disparity_metrics(pred, gt, valid=m)
+        out.update({f"{part}_{k}": met[k] for k in KEYS})
+        out[f"{part}_n"] = met["n"]
+    return out
+
+
+def _mean(rows: list[dict]) -> dict[str, float]:
+    keys = [k for k in rows[0] if k != "scene"]
+    out = {}
+    for k in keys:
+        vals = [r[k] for r in rows if np.isfinite(r[k])]
+        out[k] = float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
+def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path]) -> dict:
+    """Every method of the module docstring on ``scenes`` (with ground truth); ``weights``:
+    label → checkpoint, each scored unguided (``<label>``) and guided (``<label>_guided``, when
+    the net has a guided stage). Returns per-method per-scene rows and means, the hint's density
+    and the share of ground-truth pixels in its holes."""
+    t0 = time.monotonic()
+    hints = proxied(scenes, GUIDE_PROXY)  # ground truth removed: the hint never sees it
+    preds: dict[str, list[np.ndarray]] = {
+        "sgbm": [sgbm_predict(mv) for mv in scenes],
+        "proxy_fill": [fill_holes(h.proxy, h.keep) for h in hints],
+    }
+    for label, path in weights.items():
+        tr = trainer_from(Path(path), 0.0, 1e-4)  # inference only: lr unused
+        preds[label] = [net_predict(tr, mv) for mv in scenes]
+        if tr.guided:
+            preds[f"{label}_guided"] = [net_predict(tr, mv, h)
+                                        for mv, h in zip(scenes, hints, strict=True)]
+    res: dict = {"set": name, "n_scenes": len(scenes), "methods": {}}
+    masks = []
+    for mv, h in zip(scenes, hints, strict=True):
+        gt = np.nan_to_num(mv.gt_disparity.astype(np.float32), nan=0.0)
+        masks.append((gt, _masks(mv, h, gt)))
+    for method, ps in preds.items():
+        rows = [{"scene": str(mv.extra.get("scene", "?")), **_score(p, gt, m)}
+                for mv, p, (gt, m) in zip(scenes, ps, masks, strict=True)]
+        res["methods"][method] = {"mean": _mean(rows), "scenes": rows}
+    res["hint_density"] = float(np.mean([h.keep.mean() for h in hints]))
+    res["holes_share"] = float(np.mean([m["holes"].sum() / max(1, m["all"].sum())
+                                        for _, m in masks]))
+    res["time_s"] = time.monotonic() - t0
+    return res
+
+
+def run(sets: list[tuple[str, list[Multiview]]], weights: dict[str, Path]) -> dict:
+    results = []
+    for name, scenes in sets:
+        r = evaluate_set(name, scenes, weights)
+        print(f"[heldout] {name}: {len(scenes)} scenes in {r['time_s']:.0f} s", flush=True)
+        results.append(r)
+    return {"results": results, "weights": {k: str(v) for k, v in weights.items()},
+            "date": time.strftime("%Y-%m-%d %H:%M")}
+
+
+# ------------------------------------------------------------------------------- tables
+
+LABELS = {"sgbm": "StereoSGBM center→right", "proxy_fill": "no network: proxy + row fill"}
+
+
+def _label(method: str) -> str:
+    if method in LABELS:
+        return LABELS[method]
+    if method.endswith("_guided"):
+        return f"{method[:-len('_guided')]}, guided"
+    return f"{method}, unguided"
+
+
+def _f(x: float) -> str:
+    return "–" if not np.isfinite(x) else f"{x:.2f}"
+
+
+def table_all(results: list[dict]) -> str:
+    """Set × method: EPE px, Bad-1 %, Bad-2 % over every pixel with ground truth."""
+    lines = ["| set | scenes | method | EPE px | Bad-1 % | Bad-2 % |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        for method, v in r["methods"].items():
+            m = v["mean"]
+            lines.append(f"| {r['set']} | {r['n_scenes']} | {_label(method)} | "
+                         f"{_f(m['all_epe'])} | {_f(m['all_bad1'])} | {_f(m['all_bad2'])} |")
+    return "\n".join(lines)
+
+
+def table_holes(results: list[dict]) -> str:
+    """In the hint's holes: the row fill against the guided output and the unguided net."""
+    lines = ["| set | holes (% of GT px) | method | holes EPE | holes Bad-2 % | occluded EPE / "
+             "Bad-2 | low texture EPE / Bad-2 | other EPE / Bad-2 |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        for method, v in r["methods"].items():
+            if method == "sgbm":
+                continue
+            m = v["mean"]
+            parts = " | ".join(f"{_f(m[f'{p}_epe'])} / {_f(m[f'{p}_bad2'])}"
+                               for p in HOLE_PARTS[1:])
+            lines.append(f"| {r['set']} | {r['holes_share'] * 100:.1f} | "
+                         f"{'row fill of the hint' if method == 'proxy_fill' else _label(method)} | "
+                         f"{_f(m['holes_epe'])} | {_f(m['holes_bad2'])} | {parts} |")
+    return "\n".join(lines)
+
+
+def verdict(results: list[dict], label: str = "default") -> list[str]:
+    """One line per set: does the guided stage beat the row fill in the hint's holes?"""
+    out = []
+    for r in results:
+        ms = r["methods"]
+        if f"{label}_guided" not in ms:
+            continue
+        g, f = ms[f"{label}_guided"]["mean"], ms["proxy_fill"]["mean"]
+        wins = (g["holes_bad2"] < f["holes_bad2"]) + (g["holes_epe"] < f["holes_epe"])
+        say = {2: "the guided stage wins", 1: "mixed", 0: "the row fill wins"}[wins]
+        out.append(f"{r['set']}: in the holes, {label} guided {g['holes_epe']:.2f} px / "
+                   f"{g['holes_bad2']:.1f} % against the row fill's {f['holes_epe']:.2f} px / "
+                   f"{f['holes_bad2']:.1f} %: {say}")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", action="append", default=[], metavar="C",
+                    help="also score these weights (repeatable; label: the file's stem)")
+    ap.add_argument("--weights", default=str(DEFAULT_WEIGHTS),
+                    help="the weights of the 'default' rows (default: the shipped ones)")
+    ap.add_argument("--quick", action="store_true", help="two scenes per set")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "heldout.json"))
+    args = ap.parse_args(argv)
+    keep_freed_memory()
+    torch.set_num_threads(args.threads)
+    weights = {"default": Path(args.weights)}
+    for c in args.checkpoint:
+        label = Path(c).stem
+        weights[label if label not in weights else f"{label}_{len(weights)}"] = Path(c)
+    sets = heldout_sets(args.quick)
+    if not sets:
+        raise SystemExit("no held-out set found: expected ../shared/data (or $RIGD_DATA) and/or "
+                         "$RIGD_EVAL_DATA; see docs/RESULTS.md §0")
+    res = run(sets, weights)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=1, default=float))
+    print(table_all(res["results"]))
+    print()
+    print(table_holes(res["results"]))
+    print()
+    for label in weights:
+        print("\n".join(verdict(res["results"], label)))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,133 @@
+"""The evaluation split and its yardstick: training reads no evaluation scene, the KITTI 2012
+loader, benchmarks/heldout_eval.py and benchmarks/adapt_heldout.py's pieces."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from benchmarks import heldout_eval, train_default
+from benchmarks.adapt_heldout import criteria, export_scenes
+from benchmarks.common import eval_data_dir, shared_data_dir
+from capture.datasets import kitti_frames, load_kitti
+from capture.recorder import find_scenes, read_scene
+from online.checkpoint import DEFAULT_WEIGHTS
+from rig.app.cli import main
+from rig.errors import DataError
+
+torch.set_num_threads(1)
+
+
+def test_training_reads_no_evaluation_scene_without_the_flag(monkeypatch):
+    def looked(*_):
+        raise AssertionError("real_triplets looked for the shared data without --read-eval-data")
+
+    monkeypatch.setattr(train_default, "shared_data_dir", looked)
+    assert train_default.real_triplets(1) == [] and train_default.real_triplets(2) == []
+
+
+@pytest.mark.skipif(shared_data_dir() is None, reason="no shared data (../shared/data, $RIGD_DATA)")
+def test_the_flag_that_contaminates_the_evaluation_reads_the_shared_triplets():
+    scenes = train_default.real_triplets(2, read_eval_data=True)
+    assert len(scenes) >= 3 and all(s.name.startswith("mb-") for s in scenes)
+
+
+def _fake_kitti2012(root: Path, h: int = 20, w: int = 40) -> Path:
+    d = root / "kitti2012" / "training"
+    rng = np.random.default_rng(0)
+    for sub in ("colored_0", "colored_1", "disp_occ"):
+        (d / sub).mkdir(parents=True)
+    img = rng.integers(0, 255, (h, w, 3), np.uint8)
+    cv2.imwrite(str(d / "colored_0" / "000000_10.png"), img)
+    cv2.imwrite(str(d / "colored_1" / "000000_10.png"), np.roll(img, -3, axis=1))
+    gt = np.zeros((h, w), np.uint16)
+    gt[:, : w // 2] = 3 * 256  # the right half unknown (0), as KITTI's sparse laser truth
+    cv2.imwrite(str(d / "disp_occ" / "000000_10.png"), gt)
+    cv2.imwrite(str(d / "colored_0" / "000001_10.png"), img)  # no right image: left out
+    return d
+
+
+def test_kitti2012_layout_loads_as_a_two_view_set(tmp_path):
+    d = _fake_kitti2012(tmp_path)
+    frames = kitti_frames(tmp_path, "kitti2012")
+    assert [f.name for f in frames] == ["000000_10.png"]
+    mv = load_kitti(frames[0], 0.5)
+    assert mv.views == ["center", "right"] and mv.extra["dataset"] == "kitti2012"
+    assert mv.images["center"].shape == (10, 20, 3)
+    np.testing.assert_array_equal(np.unique(mv.gt_disparity), [0.0, 1.5])  # 3 px at half size
+    assert kitti_frames(tmp_path, "kitti2015") == []
+    with pytest.raises(DataError, match="colored_0"):
+        load_kitti(d / "disp_occ" / "000000_10.png")
+
+
+@pytest.mark.skipif(eval_data_dir() is None, reason="no $RIGD_EVAL_DATA")
+def test_the_brought_in_kitti2012_frames_have_real_ground_truth():
+    frames = kitti_frames(eval_data_dir(), "kitti2012")
+    assert len(frames) == 3
+    for f in frames:
+        mv = load_kitti(f)
+        known = mv.gt_disparity > 0
+        assert 0.1 < known.mean() < 0.8  # sparse laser ground truth
+        assert 1.0 < mv.gt_disparity[known].mean() < 100.0
+
+
+@pytest.fixture(scope="module")
+def sim_scenes():
+    sim = pytest.importorskip("capture.sim")
+    return [sim.SimRig(sim.SimConfig(width=128, height=96, focal_px=112.0, seed=s,
+                                     supersample=1)).render() for s in (0, 1)]
+
+
+def test_heldout_eval_scores_every_method_and_the_hint_holes(sim_scenes):
+    res = heldout_eval.evaluate_set("sim", sim_scenes, {"default": DEFAULT_WEIGHTS})
+    ms = res["methods"]
+    assert set(ms) == {"sgbm", "proxy_fill", "default", "default_guided"}
+    assert ms["proxy_fill"]["mean"]["all_epe"] < ms["sgbm"]["mean"]["all_epe"]
+    assert 0.0 < res["holes_share"] < 0.5
+    for method in ms.values():
+        for row in method["scenes"]:
+            # the holes and the kept pixels split the pixels with ground truth
+            parts = sum(row[f"{p}_n"] for p in heldout_eval.HOLE_PARTS[1:])
+            assert parts == row["holes_n"] < row["all_n"]
+    table = heldout_eval.table_all([res])
+    assert "no network: proxy + row fill" in table and "default, guided" in table
+    holes = heldout_eval.table_holes([res])
+    assert "row fill of the hint" in holes and "StereoSGBM" not in holes
+    (line,) = heldout_eval.verdict([res])
+    assert line.startswith("sim: in the holes") and line.split(": ")[-1] in (
+        "the guided stage wins", "mixed", "the row fill wins")
+
+
+def test_adapt_heldout_exports_without_ground_truth_and_judges_by_the_issue_bars(
+        sim_scenes, tmp_path):
+    assert export_scenes(sim_scenes, tmp_path / "scenes") == 2
+    paths = find_scenes(tmp_path / "scenes")
+    assert len(paths) == 2
+    for p in paths:
+        assert not (p / "disparity.png").exists()
+        mv = read_scene(p)
+        assert mv.gt_disparity is None
+    np.testing.assert_array_equal(read_scene(paths[0]).images["center"],
+                                  sim_scenes[0].images["center"])
+
+    def res(b0, b1, g0, g1):
+        return {"methods": {"start": {"mean": {"all_bad2": b0}},
+                            "adapted": {"mean": {"all_bad2": b1}},
+                            "start_guided": {"mean": {"all_bad2": g0}},
+                            "adapted_guided": {"mean": {"all_bad2": g1}}}}
+
+    ok = criteria(res(10.0, 6.0, 2.0, 2.0))
+    assert ok[0].endswith(": met") and "-40 %" in ok[0] and ok[1].endswith(": met")
+    bad = criteria(res(10.0, 8.0, 2.0, 2.1))
+    assert bad[0].endswith("not met") and bad[1].endswith("not met")
+
+
+def test_finetune_refuses_a_holdout_period_below_two(tmp_path, capsys):
+    assert main(["finetune", "--data", str(tmp_path), "--steps", "1",
+                 "--holdout-every", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--holdout-every" in err and "at least 2" in err and "Traceback" not in err
