@@ -86,6 +86,15 @@ class LossConfig:
     # the step-2400 weights on the Middlebury triplets (200 steps) gave Bad-2 4.28 % at 0.5
     # against 4.7 % at 0.2 with cross-checked labels only
     w_proxy: float = 0.5
+    # Supervised term (online/supervised.py) for batches that carry exact ground truth ("gt",
+    # the sim's; synthetic pretraining, benchmarks/pretrain.py): w_supervised · (smooth-L1_β
+    # + w_sup_nll · Laplacian NLL of log σ + sup_nll_offset, the disparity σ in px being
+    # e^3 × the photometric σ: a 1 px error ~ a residual of e^-3). 0 = never (the online
+    # loop, the paper's loss).
+    w_supervised: float = 0.0
+    sup_beta: float = 1.0
+    w_sup_nll: float = 0.1
+    sup_nll_offset: float = 3.0
 
     def levels(self, step: int | None) -> tuple[int, ...]:
         """The pyramid levels at optimizer step ``step`` (None: the configured pyramid)."""
@@ -101,6 +110,9 @@ class LossConfig:
                               f"{self.t_sigma_percentile}")
         if self.w_proxy < 0:
             raise ConfigError(f"loss w_proxy: expected ≥ 0, got {self.w_proxy}")
+        if self.w_supervised < 0 or self.w_sup_nll < 0 or self.sup_beta < 0:
+            raise ConfigError(f"loss w_supervised, w_sup_nll, sup_beta: expected ≥ 0, got "
+                              f"{self.w_supervised}, {self.w_sup_nll}, {self.sup_beta}")
         if not self.pyramid or any(p < 1 for p in self.pyramid):
             raise ConfigError(f"loss pyramid: expected pooling factors ≥ 1, got {self.pyramid}")
         if self.mode not in MODES:

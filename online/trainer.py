@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from online.guide import drop_guide, pair_guides
 from online.multiscopic import LossConfig, loss_views, multiscopic_loss
 from online.network import MultiscopicNet, get_preset, match_many, with_max_disp
+from online.supervised import SupervisedConfig, add_supervised
 from rig.errors import ConfigError
 
 # TrainConfig.trainable → the parameter-name prefixes that train (() = all of them)
@@ -214,8 +215,16 @@ class Trainer:
         if "proxy" in batch and self.cfg.loss.w_proxy > 0:
             proxy = (batch["proxy"].to(self.device).float(),
                      batch["proxy_keep"].to(self.device).bool())
-        return multiscopic_loss(images, outputs, scales, self.cfg.loss, step=self.step_count,
-                                proxy=proxy)
+        terms = multiscopic_loss(images, outputs, scales, self.cfg.loss, step=self.step_count,
+                                 proxy=proxy)
+        if "gt" in batch and self.cfg.loss.w_supervised > 0:  # exact GT: synthetic pretraining
+            lc = self.cfg.loss
+            sup = SupervisedConfig(beta=lc.sup_beta, w_nll=lc.w_sup_nll,
+                                   max_disp=float(self.net.preset.max_disp),
+                                   nll_offset=lc.sup_nll_offset)
+            terms = add_supervised(terms, outputs, batch["gt"].to(self.device).float(), scales,
+                                   lc.w_supervised, sup)
+        return terms
 
     def _all_agree_finite(self, ok: bool) -> bool:
         """Under DDP every rank must take the same branch (or the all-reduce hangs)."""

@@ -19,6 +19,10 @@ VIEW_OFFSETS: dict[str, tuple[float, float]] = {
 
 OUTPUTS = ("ideal", "raw")
 
+#: Layout styles: "planes" (scene.py: a few drifting textured rectangles, the live sim) and
+#: "things" (things.py: FlyingThings3D-style stills of many objects, photo textures).
+STYLES = ("planes", "things")
+
 #: Surface kinds of a layout; "natural" (dead leaves on 1/f noise) takes whatever probability
 #: the others leave. See textures.surface_texture.
 SURFACE_KINDS = ("natural", "low_texture", "textureless", "gradient", "repeated")
@@ -87,6 +91,12 @@ class SimConfig:
     blur_sigma_px: mild defocus, Gaussian σ per camera in ``[0.5, 1]·blur_sigma_px`` px.
     Per-camera values are drawn once per rig from the seed (real cameras keep their
     differences); ``SimRig.photometry`` holds them.
+
+    style: "planes" (the live sim, scene.py) or "things" (FlyingThings3D-style stills: many
+        rectangles, boxes and strips, ``n_surfaces`` of them, at depths uniform in disparity
+        between ``max_depth_m`` and ``min_depth_m``; capture/sim/things.py).
+    photo_dir: folder of photographs for the things style's natural textures (None: the
+        ``RIGD_PHOTOS`` environment variable, else procedural textures).
     """
 
     width: int = 640
@@ -117,6 +127,8 @@ class SimConfig:
     read_noise: float | None = None
     shot_noise: float | None = None
     blur_sigma_px: float | None = None
+    style: str = "planes"
+    photo_dir: str | None = None
 
     def __post_init__(self) -> None:
         self.views = tuple(self.views)
@@ -198,5 +210,7 @@ def validate(cfg: SimConfig) -> None:
             f"sim.p_low_texture + p_textureless + p_gradient + p_repeated: expected at most 1, "
             f"got {total:.3g}; lower some of them"
         )
+    if cfg.style not in STYLES:
+        raise ConfigError(f"sim.style: expected one of {list(STYLES)}, got {cfg.style!r}")
     if cfg.output not in OUTPUTS:
         raise ConfigError(f"sim.output: expected one of {list(OUTPUTS)}, got {cfg.output!r}")

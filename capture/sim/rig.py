@@ -31,6 +31,7 @@ from capture.sim.photometry import CameraPhotometry, apply_photometry, draw_phot
 from capture.sim.render import render_plane_texture, render_view
 from capture.sim.scene import SceneLayout, layout_builder
 from capture.sim.textures import run_steps
+from capture.sim.things import things_builder
 from capture.sim.truth import center_depth, disparity_from_invdepth, occlusion_mask
 from rig.errors import ConfigError
 
@@ -86,7 +87,8 @@ class SimRig:
 
     def _builder(self, index: int):
         rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 2, index]))
-        return layout_builder(self.cfg, rng)
+        build = things_builder if self.cfg.style == "things" else layout_builder
+        return build(self.cfg, rng)
 
     def _advance_pending(self) -> None:
         """Take one step of building the next layout (live mode with relayout_every > 0)."""
@@ -117,10 +119,13 @@ class SimRig:
 
     # -- rendering -----------------------------------------------------------------------------
 
-    def render(self, t: float | None = None, output: str | None = None) -> Multiview:
+    def render(self, t: float | None = None, output: str | None = None,
+               occlusion: bool = True) -> Multiview:
         """The current layout at scene time ``t`` (default: now), without advancing time.
 
         output: "ideal" (rectified, with gt_disparity and occlusion) or "raw"; default cfg.output.
+        occlusion: compute the ideal output's occlusion masks (False: none, ``{}``; they cost
+        one ray cast per plane and side view, most of a things scene's render).
         """
         t = self.scene_time_s if t is None else float(t)
         output = self.cfg.output if output is None else output
@@ -154,7 +159,7 @@ class SimRig:
         occlusion = {
             v: occlusion_mask(center, cam, planes, invd, ids, backdrop=True)
             for v, cam in self.ideal_cameras.items() if v != "center"
-        }
+        } if occlusion else {}
         extra["raw"] = False
         return Multiview(
             rectified=True, focal_px=self.cfg.focal_px,
