@@ -134,7 +134,7 @@ def validate(trainer: Trainer, sets: dict[str, list[RenderedScene]]) -> dict[str
         for s in scenes:
             t = {v: torch.from_numpy(s.images[v]).permute(2, 0, 1).float().div(255)[None]
                  for v in ("center", "right")}
-            d = trainer.predict(t)["right"][0][0, 0].numpy()
+            d = trainer.predict(t)["right"][0][0, 0].cpu().numpy()
             rows.append(disparity_metrics(d, s.gt))
         out[key] = {k: float(np.mean([r[k] for r in rows])) for k in ("epe", "bad2")}
     return out
