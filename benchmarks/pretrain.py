@@ -26,9 +26,12 @@ Log: OUT/log.jsonl (one record per step, ``val`` every eval). Checkpoints: OUT/l
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
+import signal
+import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -203,6 +206,23 @@ class ScenePool:
             self._exec.shutdown(wait=False, cancel_futures=True)
 
 
+@contextlib.contextmanager
+def stop_on_signals(signals=(signal.SIGTERM, signal.SIGINT)):
+    """Yields an Event that SIGTERM / SIGINT set while the block runs (the handlers of before
+    come back after it): the run then ends after its current step, saves last.pt and shuts
+    its render workers down (dying on the signal would leave them running)."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop  # signals reach the main thread only
+        return
+    before = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in signals}
+    try:
+        yield stop
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="run folder (outside the repository)")
@@ -273,51 +293,61 @@ def main(argv=None) -> int:
     val_sets = validation_sets(args.photos, args.val_things, args.val_ideal)
     pool = ScenePool(args.pool, args.workers, args.photos, args.seed, trainer.step_count,
                      args.p_things, args.max_width)
-    while len(pool.scenes) < args.min_pool:
-        pool.refill(wait=True)
-    print(f"validation + first {len(pool.scenes)} scenes in {time.monotonic() - t0:.0f} s",
-          flush=True)
-    rng = np.random.default_rng(np.random.SeedSequence([args.seed, 6, trainer.step_count]))
-    log = (out / "log.jsonl").open("a")
-    t_start = time.monotonic()
-    try:
-        while trainer.step_count < args.steps:
-            if args.hours and time.monotonic() - t_start > args.hours * 3600:
-                break
-            t = time.monotonic()
-            # a new render every --render-every steps: the renderer's share of the machine
-            taken = pool.refill(submit=trainer.step_count % args.render_every == 0)
-            t_pool = time.monotonic() - t
-            lr = lr_at(trainer.step_count - schedule_from, args.steps - schedule_from, args.lr,
-                       args.lr_min, args.warmup)
-            for g in trainer.optimizer.param_groups:
-                g["lr"] = lr
-            batch = sample_gt_batch(list(pool.scenes), args.batch, tuple(args.crop), rng)
-            t = time.monotonic()
-            terms = trainer.step(batch)
-            rec = {"step": trainer.step_count, "lr": lr, "dt": time.monotonic() - t,
-                   "pool_s": t_pool, "renders": taken,
-                   "crop": list(batch["gt"].shape[-2:]), **terms}
-            if taken:
-                rec["render_s"] = pool.render_s[-1]
-            if trainer.step_count % args.eval_every == 0 and val_sets:
-                rec["val"] = validate(trainer, val_sets)
-                v = rec["val"]
-                print(f"step {trainer.step_count}: " + " | ".join(
-                    f"{k} EPE {m['epe']:.3f} Bad-2 {m['bad2']:.2f}" for k, m in v.items())
-                    + f" | total {terms['total']:.4f} sup {terms.get('sup', float('nan')):.3f} "
-                      f"dt {rec['dt']:.2f}", flush=True)
-            log.write(json.dumps(rec) + "\n")
-            log.flush()
-            if trainer.step_count % args.checkpoint_every == 0:
-                save_checkpoint(out / "last.pt", trainer, extra)
-            if trainer.step_count % args.keep_every == 0:
-                save_checkpoint(out / f"step_{trainer.step_count}.pt", trainer, extra)
-    finally:
-        pool.close()
+    with contextlib.ExitStack() as stack:
+        stack.callback(pool.close)
+        stop = stack.enter_context(stop_on_signals())
+        while len(pool.scenes) < args.min_pool:
+            pool.refill(wait=True)
+        print(f"validation + first {len(pool.scenes)} scenes in {time.monotonic() - t0:.0f} s",
+              flush=True)
+        rng = np.random.default_rng(np.random.SeedSequence([args.seed, 6, trainer.step_count]))
+        log = stack.enter_context((out / "log.jsonl").open("a"))
+        run_steps(args, trainer, pool, val_sets, rng, log, extra, stop, time.monotonic())
     save_checkpoint(out / "last.pt", trainer, extra)
     print(f"saved {out / 'last.pt'} at step {trainer.step_count}", flush=True)
     return 0
+
+
+def run_steps(args, trainer: Trainer, pool: ScenePool, val_sets, rng, log, extra: dict,
+              stop: threading.Event, t_start: float) -> None:
+    """The training loop of :func:`main` until --steps, --hours or a stop signal."""
+    out = Path(args.out)
+    schedule_from = int(extra["schedule_from"])
+    while trainer.step_count < args.steps:
+        if args.hours and time.monotonic() - t_start > args.hours * 3600:
+            break
+        if stop.is_set():
+            print(f"stopped by a signal at step {trainer.step_count}", flush=True)
+            break
+        t = time.monotonic()
+        # a new render every --render-every steps: the renderer's share of the machine
+        taken = pool.refill(submit=trainer.step_count % args.render_every == 0)
+        t_pool = time.monotonic() - t
+        lr = lr_at(trainer.step_count - schedule_from, args.steps - schedule_from, args.lr,
+                   args.lr_min, args.warmup)
+        for g in trainer.optimizer.param_groups:
+            g["lr"] = lr
+        batch = sample_gt_batch(list(pool.scenes), args.batch, tuple(args.crop), rng)
+        t = time.monotonic()
+        terms = trainer.step(batch)
+        rec = {"step": trainer.step_count, "lr": lr, "dt": time.monotonic() - t,
+               "pool_s": t_pool, "renders": taken,
+               "crop": list(batch["gt"].shape[-2:]), **terms}
+        if taken:
+            rec["render_s"] = pool.render_s[-1]
+        if trainer.step_count % args.eval_every == 0 and val_sets:
+            rec["val"] = validate(trainer, val_sets)
+            v = rec["val"]
+            print(f"step {trainer.step_count}: " + " | ".join(
+                f"{k} EPE {m['epe']:.3f} Bad-2 {m['bad2']:.2f}" for k, m in v.items())
+                + f" | total {terms['total']:.4f} sup {terms.get('sup', float('nan')):.3f} "
+                  f"dt {rec['dt']:.2f}", flush=True)
+        log.write(json.dumps(rec) + "\n")
+        log.flush()
+        if trainer.step_count % args.checkpoint_every == 0:
+            save_checkpoint(out / "last.pt", trainer, extra)
+        if trainer.step_count % args.keep_every == 0:
+            save_checkpoint(out / f"step_{trainer.step_count}.pt", trainer, extra)
 
 
 if __name__ == "__main__":

@@ -4,12 +4,21 @@ pool, crops with ground truth, and a resumable run."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
 import torch
 
-from benchmarks.pretrain import ScenePool, crop_shape, lr_at, main, sample_gt_batch
+from benchmarks.pretrain import (
+    ScenePool,
+    crop_shape,
+    lr_at,
+    main,
+    sample_gt_batch,
+    stop_on_signals,
+)
 from benchmarks.pretrain_scenes import SIZES, RenderedScene, SceneSpec, draw_spec, render_spec
 from online.checkpoint import read_checkpoint
 
@@ -116,3 +125,35 @@ def test_run_resumes_from_last_checkpoint(tmp_path, monkeypatch):
     assert steps == [1, 2, 3]
     rec = json.loads((out / "log.jsonl").read_text().splitlines()[-1])
     assert rec["sup"] > 0 and "photo" in rec  # supervised and self-supervised terms
+
+
+def test_signal_sets_the_stop_event_and_handlers_come_back():
+    before = signal.getsignal(signal.SIGTERM)
+    with stop_on_signals() as stop:
+        assert not stop.is_set()
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.wait(5.0)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_sigterm_ends_the_run_with_a_checkpoint(tmp_path, monkeypatch, capsys):
+    import benchmarks.pretrain as pretrain
+
+    scene = ramp_scene(64, 96)
+    scene.gt = np.full_like(scene.gt, 3.0)
+    calls = []
+
+    def render(spec):  # the pool renders once per step: the third step's render sends TERM
+        calls.append(spec.seed)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return [scene]
+
+    monkeypatch.setattr(pretrain, "render_spec", render)
+    out = tmp_path / "run"
+    assert main(["--out", str(out), "--workers", "0", "--val-things", "0", "--val-ideal", "0",
+                 "--crop", "32", "64", "--batch", "1", "--min-pool", "1", "--pool", "2",
+                 "--render-every", "1", "--checkpoint-every", "100", "--steps", "50"]) == 0
+    step = read_checkpoint(out / "last.pt")["trainer"]["step"]
+    assert 1 <= step < 50  # stopped early, and saved where it stopped
+    assert f"stopped by a signal at step {step}" in capsys.readouterr().out
