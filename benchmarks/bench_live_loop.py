@@ -62,10 +62,10 @@ def isolated(cfg, n_steps: int) -> dict[str, float]:
 
     from capture.factory import make_source
     from capture.ringbuffer import RingBuffer
-    from online.finetune import predict_reference, to_tensors
+    from online.finetune import predict_reference, to_tensors, torch_threads_for
     from online.trainer import Trainer
 
-    torch.set_num_threads(cfg.finetune.loop.torch_threads)
+    torch.set_num_threads(torch_threads_for(cfg.finetune.loop, recorded=False))
     src = make_source(cfg, paced=False)
     src.open()
     first = src.capture()
@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> None:
          "grab→log median s", "grab→log p95 s", "capture fps", ".rrd MB/min"],
         rows,
         extra={"quick": a.quick, "duration_s": duration, "isolated": iso, "live": lv,
-               "torch_threads": cfg.finetune.loop.torch_threads,
+               "torch_threads": cfg.finetune.loop.torch_threads or 1,  # live: null is 1
                "settings": {"image": size, "live_scale": cfg.finetune.live.scale,
                             "rate_hz": cfg.rerun.rate_hz, "jpeg_quality": cfg.rerun.jpeg_quality,
                             "depth_width": cfg.rerun.depth_width}},

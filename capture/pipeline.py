@@ -228,6 +228,15 @@ class Pipeline:
         self._threads = [t for t in self._threads if t.is_alive()]
         return stuck
 
+    def in_flight(self) -> int:
+        """Sets grabbed that have not yet left the pipeline: stored in (or refused by) the
+        buffer, failed on the way, or dropped at a hand-off. A finite recorded source reads
+        its next scene only at 0, so that no scene of it is dropped unread."""
+        st = self.stages
+        left = (st["buffer"].n_out + st["buffer"].errors + st["rectify"].errors
+                + self._raw.dropped + self._rect.dropped)
+        return st["capture"].n_out - left
+
     def threads_alive(self) -> int:
         return sum(t.is_alive() for t in self._threads)
 

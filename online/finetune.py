@@ -76,7 +76,15 @@ class LoopConfig:
     # steps this run (not counting resumed ones)
     max_steps: int | None = setting(None, derived="the command line's --steps")
     n_eval_scenes: int = setting(4, NON_NEGATIVE)
-    torch_threads: int = setting(1, POSITIVE)
+    # torch's intra-op threads (process-wide: the live view's inference shares them). null:
+    # 1 on a live rig, where capture and the live view must keep real time beside training;
+    # torch's default (one per core, as `rigd train`) for `rigd finetune --data`, whose source
+    # stops once the folder is read: there the training thread gets the cores
+    torch_threads: int | None = setting(None, POSITIVE)
+    # `--data` with more scenes than the buffer holds: once it is full, read one more scene
+    # (replacing the oldest) every this many steps, round the folder for as long as the run
+    # lasts (a folder that fits is read once). Each read costs its labels (two SGBM runs)
+    refill_every: int = setting(4, POSITIVE)
     # the training thread's nice increment (Linux, per thread; 0 = as the process): a higher
     # value lets capture and the live view go first on a shared CPU, and training takes what
     # they leave. bench_live_loop, 640×480 sim, live scale 2, 180 s, load ≈ 5 (a training run
@@ -106,6 +114,21 @@ def lower_priority(increment: int) -> int | None:
         return None
 
 
+_TORCH_DEFAULT_THREADS: list[int] = []  # torch's own choice, read before anyone changed it
+
+
+def torch_threads_for(cfg: LoopConfig, recorded: bool) -> int:
+    """The intra-op thread count of a run: ``cfg.torch_threads`` where set, else 1 on a live
+    rig and torch's default (one per core, what `rigd train` uses) on recorded scenes."""
+    import torch
+
+    if not _TORCH_DEFAULT_THREADS:
+        _TORCH_DEFAULT_THREADS.append(torch.get_num_threads())
+    if cfg.torch_threads:
+        return int(cfg.torch_threads)
+    return _TORCH_DEFAULT_THREADS[0] if recorded else 1
+
+
 @dataclass
 class LoopStats:
     steps_run: int = 0
@@ -118,11 +141,21 @@ class LoopStats:
     # (step, EPE, Bad-2) of the newest scene each time it was shown (the last 200)
     live_history: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
     step_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=16))
+    first_step_t: float | None = None  # time.monotonic() at the end of the run's first step
 
     @property
     def steps_per_s(self) -> float:
+        """Over the last 16 steps (the status line's figure)."""
         t = list(self.step_times)
         return 0.0 if len(t) < 2 else (len(t) - 1) / max(t[-1] - t[0], 1e-9)
+
+    @property
+    def run_steps_per_s(self) -> float:
+        """Over the whole run, from the end of its first step (which also warms caches up) to
+        the end of its last: the figure to set beside `rigd train`'s (benchmarks/)."""
+        if self.first_step_t is None or self.steps_run < 2:
+            return 0.0
+        return (self.steps_run - 1) / max(self.step_times[-1] - self.first_step_t, 1e-9)
 
 
 # -- numpy batch → trainer batch -----------------------------------------------------------
@@ -307,6 +340,7 @@ class FinetuneLoop:
         self.eval_interrupted = False  # a stop came before the start evaluation finished
         self.heldback_loss: dict[str, float] = {}
         self.rolled_back_at_end = False
+        self.adapted_step: int | None = None  # the step the run reached before an end rollback
         tc = trainer.cfg  # the trainer owns batch and crop; the crop is cut to the buffer's size
         self.batch = tc.batch
         self.crop = (min(tc.crop[0], buffer.height), min(tc.crop[1], buffer.width))
@@ -359,7 +393,8 @@ class FinetuneLoop:
     def _run(self) -> None:
         import torch
 
-        torch.set_num_threads(self.cfg.torch_threads)
+        if self.cfg.torch_threads:  # None: the process's setting (the daemon resolves it)
+            torch.set_num_threads(self.cfg.torch_threads)
         lower_priority(self.cfg.nice)
         try:
             while not self._stop.is_set() and not self.buffer.wait_for(self.cfg.min_scenes, 0.2):
@@ -386,6 +421,8 @@ class FinetuneLoop:
         st = self.stats
         st.steps_run += 1
         st.step_times.append(time.monotonic())
+        if st.first_step_t is None:
+            st.first_step_t = st.step_times[-1]
         finite = all(math.isfinite(v) for v in losses.values())
         if losses.get("skipped", 0.0) >= 1.0 or not finite:
             st.skipped_steps += 1
@@ -499,6 +536,7 @@ class FinetuneLoop:
                 after = photometric_of(self.trainer, self.heldback)
             self.heldback_loss["after"] = after
             if self.cfg.rollback_at_end and after > self.heldback_loss["before"]:
+                self.adapted_step = int(self.trainer.step_count)
                 with self._lock:
                     self.trainer.load_state_dict(copy.deepcopy(self._start_state))
                 self.rolled_back_at_end = True
@@ -528,6 +566,11 @@ class FinetuneLoop:
             "heldback_loss": dict(self.heldback_loss),
             "eval_interrupted": self.eval_interrupted,
             "rolled_back_at_end": self.rolled_back_at_end,
+            # the end-of-run guard's verdict: the start weights kept (latest.pt holds them),
+            # the step the discarded adaptation had reached
+            "kept_start_weights": self.rolled_back_at_end,
+            "adapted_step": self.adapted_step,
+            "steps_per_s": st.run_steps_per_s,
         }
 
     def _emit_scalars(self, step: int, losses: dict[str, float]) -> None:

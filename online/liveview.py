@@ -74,6 +74,19 @@ class LiveViewConfig:
     # 160×120 sim pair scores 7.9 px as given, 0.19 px upsampled to 640 (docs/RESULTS.md §3a).
     # Costs the larger forward: null (off) by default.
     min_width: int | None = setting(None, (lambda v: v >= 16, "≥ 16 px (or null: off)"))
+    # `rigd finetune --data` with a viewer sink: the live view shows the stored scenes in turn
+    # and rests after each frame so that it is busy at most this fraction of the time (a frame
+    # of t seconds is followed by t·(1/share − 1) s of rest); the training thread gets the
+    # rest of the CPU. Without a viewer sink (`--rerun none`) it is off
+    data_share: float = setting(0.1, (lambda v: 0 < v <= 1, "a fraction in (0, 1]"))
+
+
+def rest_after(spent_s: float, share: float | None) -> float:
+    """Seconds to rest after a frame that took ``spent_s`` so that frames take at most
+    ``share`` of the time (0 for None: no bound)."""
+    if share is None or share >= 1:
+        return 0.0
+    return max(0.0, spent_s) * (1.0 / share - 1.0)
 
 
 def batch_of(mv: Multiview) -> Batch:
@@ -131,12 +144,15 @@ class LiveView:
     rate_hz: frames per second at most (0: as fast as sets and inference allow).
     on_frame: receives each :class:`online.stream.StreamFrame` (``RerunStream.submit``).
     on_metrics: ``(step, metrics)`` for each shown set with ground truth.
+    max_share: rest after each frame so that frames take at most this fraction of the time
+        (:func:`rest_after`; None: ``rate_hz`` alone paces).
     """
 
     def __init__(self, cfg: LiveViewConfig, newest: Callable[..., Multiview | None], model, *,
                  weights: Callable[[], tuple[int, dict] | None] | None = None,
                  rate_hz: float = 2.0, on_frame: Callable[[object], object] | None = None,
-                 on_metrics: Callable[[int, dict], None] | None = None, device=None):
+                 on_metrics: Callable[[int, dict], None] | None = None, device=None,
+                 max_share: float | None = None):
         self.cfg = cfg
         self.newest = newest
         self.model = model
@@ -145,6 +161,8 @@ class LiveView:
         self.on_frame = on_frame
         self.on_metrics = on_metrics
         self.device = device
+        self.max_share = max_share
+        self.busy_s = 0.0  # wall time spent on frames (fetch, inference, scoring)
         self.step = 0  # training step of the weights in use
         self.shown = 0
         self.refreshes = 0
@@ -198,6 +216,7 @@ class LiveView:
                 wait = next_t - time.monotonic()
                 if wait > 0 and self._stop.wait(wait):
                     break
+                t0 = time.monotonic()
                 try:
                     mv = self.newest(after_seq=self.last_seq, timeout_s=0.5, fresh=True)
                 except DataError as e:
@@ -210,7 +229,9 @@ class LiveView:
                 self.show(mv)
                 # the next frame one period after this one was handed over, so it never waits
                 # in the stream for the stream's own rate limit (the same rate_hz)
-                next_t = time.monotonic() + period
+                spent = time.monotonic() - t0
+                self.busy_s += spent
+                next_t = time.monotonic() + max(period, rest_after(spent, self.max_share))
         except BaseException as e:  # recorded: the daemon stops on it
             self.failed = e
             log.exception("live view: the thread failed")

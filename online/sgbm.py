@@ -9,6 +9,24 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from rig.errors import DataError
+
+
+def search_range(max_disp: int) -> int:
+    """StereoSGBM's ``numDisparities`` for ``max_disp``: rounded up to a multiple of 16, ≥ 16."""
+    return max(16, int(np.ceil(max_disp / 16.0)) * 16)
+
+
+def check_width(width: int, max_disp: int, what: str = "images", advice: str = "") -> None:
+    """Refuse images too narrow for the search range: OpenCV's SGBM needs more columns than
+    ``numDisparities`` (measured with OpenCV 5.1: at width = range − 1 it crashes the process
+    with a segmentation fault, at other narrow widths it raises a cv2.error with an absurd
+    allocation size), so the check must come before the call, never after."""
+    n = search_range(max_disp)
+    if width <= n:
+        raise DataError(f"{what}: expected images wider than StereoSGBM's search range of {n} px "
+                        f"(at least {n + 1} px), got {width} px; {advice or 'use larger images'}")
+
 
 def fill_invalid(disp: np.ndarray) -> np.ndarray:
     """Replace invalid (≤ 0 or non-finite) pixels by the smaller of the nearest valid values to
@@ -37,11 +55,13 @@ def sgbm_disparity(center_rgb: np.ndarray, right_rgb: np.ndarray, max_disp: int,
                    block: int = 5, fill: bool = True) -> np.ndarray:
     """(H, W) float32 disparity px of the center view (I_c(u) ≈ I_r(u − D)), from (H, W, 3)
     uint8 RGB images. max_disp is rounded up to a multiple of 16; invalid pixels are
-    background-filled (``fill``) or 0."""
+    background-filled (``fill``) or 0. DataError for images no wider than that range."""
     if center_rgb.shape != right_rgb.shape or center_rgb.ndim != 3:
         raise ValueError(f"expected two (H, W, 3) images of one shape, got {center_rgb.shape} "
                          f"and {right_rgb.shape}")
-    n = max(16, int(np.ceil(max_disp / 16.0)) * 16)
+    n = search_range(max_disp)
+    h, w = center_rgb.shape[:2]
+    check_width(w, n, f"images of {w}×{h} px")
     # P1/P2: OpenCV's documented recommendation 8·cn·block² and 32·cn·block²
     matcher = cv2.StereoSGBM_create(
         minDisparity=0, numDisparities=n, blockSize=block,

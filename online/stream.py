@@ -55,6 +55,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 from urllib.parse import urlparse
 
@@ -309,6 +310,9 @@ class RerunStream:
                 self._rotation = RotatingFile(path, self.cfg.rotate_mb, self.cfg.rotate_minutes,
                                               self.cfg.keep)
                 path = str(self._rotation.next())
+            # the SDK creates no folder (a `--rerun save new/x.rrd` failed there, after the
+            # start-up); the path was checked creatable before the run
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
             # The blueprint must go to save(): one given only to init() is not written.
             self._rec.save(path, default_blueprint=default_blueprint(self.cfg.views))
             self._connected = True

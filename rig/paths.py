@@ -8,6 +8,7 @@ refused before minutes of inference or training, and nothing is left behind by t
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 from rig.errors import DataError
@@ -28,6 +29,21 @@ def _check_parent(p: Path, what: str) -> None:
     if not os.access(anc, os.W_OK | os.X_OK):
         raise DataError(f"{what} {str(p)!r}: folder {str(anc)!r} is not writable; fix its permissions "
                         "or choose another path")
+    _probe(anc, p, what)
+
+
+def _probe(folder: Path, p: Path, what: str) -> None:
+    """Create and remove one empty file in ``folder``: permission bits do not tell everything
+    (root may write anywhere by them, yet nothing can be created under ``/proc``, a read-only
+    mount or a full quota), and the run would only find out at its first write."""
+    try:
+        fd, name = tempfile.mkstemp(prefix=".rigd-probe-", dir=folder)
+    except OSError as e:
+        raise DataError(f"{what} {str(p)!r}: expected a place where files can be created, but "
+                        f"creating one in {str(folder)!r} failed ({e.strerror or e}); choose "
+                        "another path") from None
+    os.close(fd)
+    os.unlink(name)
 
 
 def check_output_dir(path: str | Path, what: str) -> Path:
@@ -40,6 +56,7 @@ def check_output_dir(path: str | Path, what: str) -> Path:
         if not os.access(p, os.W_OK | os.X_OK):
             raise DataError(f"{what} {str(p)!r} is not writable; fix its permissions or choose "
                             "another folder")
+        _probe(p, p, what)
         return p
     _check_parent(p, what)
     return p

@@ -146,6 +146,27 @@ def test_finetune_checkpoint_dir_unwritable(tmp_path):
     assert "--checkpoint-dir" in line
 
 
+# /proc passes every permission test for root, yet nothing can be created under it: these
+# ended in a RuntimeError (rerun) and a FileNotFoundError after the start-up
+def test_finetune_data_rerun_save_where_no_file_can_be_created(tmp_path, scenes):
+    line = careless(tmp_path, "finetune", "--data", str(scenes), "--steps", "1",
+                    "--checkpoint-dir", "ck", "--rerun", "save", "/proc/x.rrd", watch=(scenes,))
+    assert "--rerun save '/proc/x.rrd'" in line and "choose another path" in line
+
+
+def test_finetune_data_checkpoint_dir_where_no_folder_can_be_created(tmp_path, scenes):
+    line = careless(tmp_path, "finetune", "--data", str(scenes), "--steps", "1",
+                    "--rerun", "none", "--checkpoint-dir", "/proc/ck", watch=(scenes,))
+    assert "--checkpoint-dir '/proc/ck'" in line and "choose another path" in line
+
+
+def test_calibrate_output_where_no_file_can_be_created(tmp_path):
+    (tmp_path / "board").mkdir()
+    line = careless(tmp_path, "calibrate", "--images", "board", "--board", "checkerboard:9x6:25",
+                    "-o", "/proc/calib.yaml")
+    assert "-o '/proc/calib.yaml'" in line
+
+
 def test_capture_out_onto_a_file(tmp_path):
     (tmp_path / "afile").write_text("x")
     line = careless(tmp_path, "capture", "--out", "afile", "--scenes", "1")
@@ -157,6 +178,17 @@ def test_capture_out_onto_a_file(tmp_path):
 def test_missing_image_says_not_found_without_opencv_warning(tmp_path, views):
     line = careless(tmp_path, "infer", "nothere.png", views[1], "-o", "out")
     assert "'nothere.png' not found" in line  # stderr had exactly this line: no [ WARN … ]
+
+
+def test_infer_on_images_too_small_for_the_hints_matcher(tmp_path):
+    # a 1×1 pair made OpenCV's SGBM ask for 18446744073709547109 bytes (and a 15-px wide one
+    # crashes the process): refused, with the way out
+    import cv2
+    import numpy as np
+
+    cv2.imwrite(str(tmp_path / "tiny.png"), np.full((1, 1, 3), 128, np.uint8))
+    line = careless(tmp_path, "infer", "tiny.png", "tiny.png", "-o", "out")
+    assert "(1×1 px)" in line and "at least 17 px" in line and "--no-guide" in line
 
 
 def test_foreign_meta_json_in_eval(tmp_path, foreign):

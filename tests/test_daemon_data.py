@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import threading
 
 import pytest
@@ -15,6 +16,7 @@ from rig.app.daemon import Daemon, DaemonOptions
 from rig.app.sdnotify import Notifier
 from rig.errors import ConfigError, DataError
 from tests.daemon_util import tiny_rig
+from tests.waiting import HANG_S, wait_until
 
 
 def _record(root, n: int, output: str = "ideal") -> None:
@@ -25,33 +27,66 @@ def _record(root, n: int, output: str = "ideal") -> None:
         w.write(rig.capture())
 
 
-def test_finetunes_on_recorded_scenes(tmp_path):
+def _run_until(d: Daemon, done) -> None:
+    """Run ``d`` on a thread until ``done(d)`` holds (or the hang bound), then signal it."""
+    stop = threading.Event()
+    status: list[int] = []
+    t = threading.Thread(target=lambda: status.append(d.run(stop)), daemon=True)
+    t.start()
+    assert wait_until(lambda: d.loop is not None and done(d) or not t.is_alive())
+    stop.set()
+    t.join(HANG_S)
+    assert status == [0]
+
+
+def test_finetunes_on_recorded_scenes_reading_each_once(tmp_path, caplog):
     data = tmp_path / "scenes"
     _record(data, 4)
     cfg = load_rig(tiny_rig(tmp_path))
     d = Daemon(cfg, DaemonOptions(data_dir=str(data), steps=4), notifier=Notifier(None))
-    assert d.run(threading.Event()) == 0
+    with caplog.at_level("INFO", logger="rigd"):
+        assert d.run(threading.Event()) == 0
     r = d.result
     assert r["steps_run"] == 4 and (tmp_path / "ck" / "latest.pt").exists()
-    assert r["source_replayed"] >= 4  # every recorded scene was read (and cycled)
+    # each scene read, labelled and stored once, then the source stopped (it used to replay
+    # the folder for as long as the run lasted, and every lap took the trainer's CPU)
+    assert r["source_replayed"] == 4 and r["source_done"] == 1.0
+    assert d.pipeline.finished.is_set() and d.pipeline.ended is None
+    assert r["buffer_offered"] == 4 and r["buffer_accepted"] == 4 and len(d.buffer) == 4
     assert r["start"] is not None and r["end"] is not None  # recorded ground truth scores it
     assert d.buffer.views == ["left", "center", "right"] and (d.buffer.height, d.buffer.width) == (64, 128)
+    # no viewer sink: no live view; the CPU by thread group, the training thread's included
+    assert d.live is None and r["live_view"].startswith("off")
+    assert set(r["cpu_s"]) == {"training", "capture", "labels", "live view", "other"}
+    assert r["cpu_s"]["training"] > 0 and r["cpu_s"]["live view"] == 0
+    assert r["steps_per_s"] > 0
+    line = d._status_line()
+    assert "scenes read 4/4 (source stopped)" in line and "live view off" in line
+    assert "CPU " in line and "training " in line
+    summary = cmd.format_summary(r)
+    assert "read each of the 4 scene(s) once, then stopped the source" in summary
+    assert "CPU " in summary and "training " in summary and "steps/s after the first step" in summary
 
 
-def test_recording_a_replayed_folder_writes_each_scene_once(tmp_path):
-    # --data replays its folder in a loop; --record used to write every lap again
+def test_a_folder_larger_than_the_buffer_goes_round_paced_by_training(tmp_path):
+    # with --record: a scene that comes round again is counted, never written twice
     data = tmp_path / "scenes"
     _record(data, 3)
-    cfg = load_rig(tiny_rig(tmp_path))
+    cfg = load_rig(tiny_rig(tmp_path, refill_every=2))
+    cfg.buffer_capacity = 2
     out = tmp_path / "again"
-    d = Daemon(cfg, DaemonOptions(data_dir=str(data), steps=4, record_dir=str(out)),
+    d = Daemon(cfg, DaemonOptions(data_dir=str(data), record_dir=str(out)),
                notifier=Notifier(None))
-    assert d.run(threading.Event()) == 0
+    _run_until(d, lambda d: d.writer.duplicates >= 1 and d.loop.stats.steps_run >= 6)
     r = d.result
-    assert r["source_replayed"] > 3  # at least one scene came round a second time
+    steps, read = r["steps_run"], r["source_replayed"]
+    assert r["source_done"] == 0.0 and read > 3  # round the folder …
+    # … one scene per refill_every steps once the buffer is full (the last may be in flight)
+    assert read <= 2 + steps // 2 + 1, (read, steps)
+    assert r["buffer_accepted"] == read - r["buffer_skipped_similar"]
     assert r["recorded"] == len(find_scenes(out)) <= 3
-    assert r["record_duplicates"] >= 1
     assert "duplicate(s) of recorded scenes not written" in cmd.format_summary(r)
+    assert "from a folder of 3 (larger than the buffer)" in cmd.format_summary(r)
 
 
 def test_a_one_scene_folder_adapts_with_held_back_loss_and_proxies(tmp_path, caplog):
@@ -123,3 +158,40 @@ def test_parser_requires_live_or_data():
         p.parse_args(["finetune", "--steps", "3"])
     with pytest.raises(SystemExit):
         p.parse_args(["finetune", "--live", "--steps", "3", "--duration", "4"])
+
+
+def test_a_run_that_made_the_held_back_loss_worse_says_it_kept_the_start_weights(
+        tmp_path, monkeypatch):
+    import online.adapt
+    from online.checkpoint import load_checkpoint
+
+    real = online.adapt.photometric_of
+    first_step: list[int] = []  # the step of the first scoring: the start weights
+
+    def worse_once_trained(trainer, batches):  # the real loss, +1 for weights past the start
+        first_step[:] = first_step or [trainer.step_count]
+        return real(trainer, batches) + (1.0 if trainer.step_count > first_step[0] else 0.0)
+
+    monkeypatch.setattr(online.adapt, "photometric_of", worse_once_trained)
+    data = tmp_path / "scenes"
+    _record(data, 2)
+    cfg = load_rig(tiny_rig(tmp_path))
+    d = Daemon(cfg, DaemonOptions(data_dir=str(data), steps=3), notifier=Notifier(None))
+    assert d.run(threading.Event()) == 0
+    r = d.result
+    start = r["start_step"]
+    hb = r["heldback_loss"]
+    assert hb["after"] > hb["before"]
+    assert r["kept_start_weights"] is True and r["adapted_step"] == start + 3
+    assert r["end_step"] == start  # the start weights, in memory and in latest.pt
+    ck = load_checkpoint(tmp_path / "ck" / "latest.pt", d.loop.trainer)
+    assert ck["extra"]["step"] == start
+    summary = cmd.format_summary(r).splitlines()
+    assert summary[0].startswith(f"fine-tuned 3 step(s): step {start} → {start + 3} ")
+    assert "then kept the start weights" in summary[0]
+    kept = [ln for ln in summary if "kept the start weights (step" in ln]
+    assert kept == [f"  kept the start weights (step {start}): the run made the held-back "
+                    f"photometric loss worse, {hb['before']:.4f} → {hb['after']:.4f}; "
+                    "latest.pt holds the start weights"]
+    assert not any(ln.startswith("  held-back photometric loss") for ln in summary)  # one line
+    json.dumps(r, default=float)  # what --summary-json writes

@@ -17,6 +17,7 @@ signal exits at once (:class:`rig.app.signals.GracefulStop`).
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
 import threading
@@ -32,16 +33,24 @@ from capture.ringbuffer import RingBuffer
 from capture.scene_source import SceneDirSource
 from capture.source import RigSource
 from online.checkpoint import set_aside_unusable
-from online.finetune import LAST_GOOD, LATEST, FinetuneLoop, resume
+from online.finetune import LAST_GOOD, LATEST, FinetuneLoop, resume, torch_threads_for
 from online.liveview import LiveView
 from online.stream import RerunStream, StreamConfig, StreamFrame
 from rig.app.config import RigConfig
+from rig.app.datafeed import DataFeed, StoredScenes
 from rig.app.sdnotify import Notifier
+from rig.cputime import CpuLedger, shares
 from rig.errors import DEVICE_FAULTS, DataError
 
 log = logging.getLogger("rigd.app.daemon")
 
 FIRST_SCENE_TIMEOUT_S = 30.0  # device faults of the first capture are retried this long
+# the daemon's threads (by name prefix) → where the status line says the CPU went; the worker
+# pools (torch's intra-op threads, OpenCV's) go with training in --data mode, where training
+# is what uses them once the folder is read, and stand on their own on a live rig
+CPU_GROUPS = {"finetune": "training", "pipeline-capture": "capture",
+              "pipeline-rectify": "capture", "pipeline-record": "capture",
+              "pipeline-buffer": "labels", "liveview": "live view"}
 
 
 @dataclass
@@ -90,13 +99,27 @@ class Daemon:
         self._opened: RigSource | None = None
         self.writer = None
         self.recording_stopped = ""  # why --record stopped writing (a full disk), if it did
+        self.feed: DataFeed | None = None  # --data: when the next recorded scene is read
+        self.torch_threads = 0
+        self.cpu = CpuLedger(CPU_GROUPS, pool_group="training" if opts.data_dir else "pools")
+        # (time, ledger) of the last status ticks: the shares cover about one log period
+        self._cpu_hist: collections.deque = collections.deque(
+            maxlen=max(2, int(opts.log_every_s / max(opts.status_every_s, 1e-3)) + 1))
 
     # -- construction --------------------------------------------------------------------------
     def _build_source(self) -> RigSource:
         if self.source is not None:
             return self.source
         if self.opts.data_dir:
-            return SceneDirSource(self.opts.data_dir)
+            # one scene at a time, each once (a larger folder: round it, paced by training)
+            loop = self.cfg.finetune.loop
+            self.feed = DataFeed(
+                full=lambda: self.buffer is not None and len(self.buffer) >= self.buffer.capacity,
+                steps=lambda: self.loop.stats.steps_run if self.loop is not None else 0,
+                refill_every=loop.refill_every)
+            src = SceneDirSource(self.opts.data_dir, gate=self.feed)
+            src.laps = 1 if len(src.paths) <= self.cfg.buffer_capacity else None
+            return src
         return make_source(self.cfg)
 
     def _first_scene(self, source: RigSource, rectifier) -> Multiview:
@@ -128,7 +151,8 @@ class Daemon:
         from online.trainer import Trainer
 
         fc = self.cfg.finetune
-        torch.set_num_threads(fc.loop.torch_threads)
+        self.torch_threads = torch_threads_for(fc.loop, recorded=bool(self.opts.data_dir))
+        torch.set_num_threads(self.torch_threads)
         source = self._build_source()
         source.open()
         self._opened = source
@@ -153,6 +177,10 @@ class Daemon:
             annotate=_proxy_annotator(fc.train),
         )
         log.info(self.buffer.describe())
+        log.info("torch threads: %d%s", self.torch_threads,
+                 "" if fc.loop.torch_threads else
+                 (" (recorded scenes: the training thread gets the cores)" if self.opts.data_dir
+                  else " (live rig: capture and the live view keep theirs)"))
         self.buffer.push(first)
 
         tcfg = fc.train
@@ -167,13 +195,15 @@ class Daemon:
         scfg.views = tuple(first.views)
         scfg.max_disp = float(trainer.net.preset.max_disp)
         self.stream = RerunStream(scfg).start()
-        lcfg = replace(fc.loop, checkpoint_dir=str(ckdir), max_steps=self.opts.steps)
+        lcfg = replace(fc.loop, checkpoint_dir=str(ckdir), max_steps=self.opts.steps,
+                       torch_threads=self.torch_threads)
         if n_recorded is not None:
             # a folder of N scenes never holds more than N distinct ones (a one-scene folder
             # waited forever for a second); adapting a deployment set offline keeps the start
             # weights when it made the held-back loss worse
-            lcfg = replace(lcfg, min_scenes=min(lcfg.min_scenes, n_recorded),
-                           n_eval_scenes=min(lcfg.n_eval_scenes, n_recorded),
+            fits = min(n_recorded, self.buffer.capacity)  # (a larger folder goes round)
+            lcfg = replace(lcfg, min_scenes=min(lcfg.min_scenes, fits),
+                           n_eval_scenes=min(lcfg.n_eval_scenes, fits),
                            rollback_at_end=True)
         device = trainer.device
 
@@ -194,12 +224,20 @@ class Daemon:
         self.pipeline = Pipeline(source, rectifier=rectifier, buffer=self.buffer, size=(h, w),
                                  record=record,
                                  take_hz=None if self.opts.data_dir else self.cfg.buffer_take_hz)
-        # the viewer's inference: the newest grabbed set on its own copy of the net, never
-        # queued behind a training step
-        self.live = LiveView(fc.live, self.pipeline.newest, reference(),
+        if self.feed is not None:
+            self.feed.attach(self.pipeline.in_flight)
+        if self.opts.data_dir and scfg.sink == "none":
+            return  # nobody watches: no live view, its net and its CPU go to training
+        # the viewer's inference on its own copy of the net, never queued behind a training
+        # step: the newest grabbed set on a live rig; the stored scenes in turn, at a bounded
+        # share of the time, on recorded ones
+        newest = (StoredScenes(source, self.buffer.capacity, (h, w)) if self.opts.data_dir
+                  else self.pipeline.newest)
+        self.live = LiveView(fc.live, newest, reference(),
                              weights=self.loop.published_weights, rate_hz=scfg.rate_hz,
                              on_frame=self.stream.submit, on_metrics=self.loop.record_live,
-                             device=device)
+                             device=device,
+                             max_share=fc.live.data_share if self.opts.data_dir else None)
 
     # -- running -------------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> int:
@@ -211,7 +249,8 @@ class Daemon:
             raise
         self.pipeline.start(open_source=False)
         self.loop.start()
-        self.live.start()
+        if self.live is not None:
+            self.live.start()
         self.notifier.ready(self._status_line())
         t0 = time.monotonic()  # --duration counts from here: fine-tuning time, not start-up
         log.info("ready: fine-tuning on %s", self._source_name())
@@ -236,7 +275,7 @@ class Daemon:
             if self.stream.failed is not None:
                 self.stop_reason = "streaming failed"
                 break
-            if self.live.failed is not None:
+            if self.live is not None and self.live.failed is not None:
                 self.stop_reason = "live view failed"
                 break
             if self.loop.done.is_set():
@@ -289,7 +328,8 @@ class Daemon:
 
         try:
             self.pipeline.stop(timeout_s=min(2.0, bound / 4))
-            self.live.stop(timeout_s=min(3.0, bound / 4))  # before the summary and the stream
+            if self.live is not None:  # before the summary and the stream
+                self.live.stop(timeout_s=min(3.0, bound / 4))
             ok = self.loop.stop(timeout_s=max(1.0, left() - 2.5))
             if not ok and self.loop.alive:
                 # returning would end the interpreter with the training thread inside torch,
@@ -314,6 +354,9 @@ class Daemon:
             guard.cancel()
             self.notifier.close()
         self.result.update(self._counters())
+        self.result["cpu_s"] = self.cpu.sample()  # None where per-thread times are unknown
+        self.result["torch_threads"] = self.torch_threads
+        self.result["live_view"] = self._live_mode()
         self.result["stop_reason"] = self.stop_reason
         self.result["started_from"] = self.started_from
         if self.writer is not None:
@@ -321,7 +364,7 @@ class Daemon:
             self.result["record_duplicates"] = self.writer.duplicates
             self.result["recording_stopped"] = self.recording_stopped
         log.info("stopped in %.2f s", time.monotonic() - t0)
-        failed = any(x.failed is not None
+        failed = any(x is not None and x.failed is not None
                      for x in (self.loop, self.pipeline, self.stream, self.live))
         return 1 if failed or not ok else 0
 
@@ -349,8 +392,46 @@ class Daemon:
         out.update(self.pipeline.stats())
         out.update(self.buffer.stats())
         out.update(self.stream.stats())
-        out.update(self.live.stats())
+        if self.live is not None:
+            out.update(self.live.stats())
         return out
+
+    def _live_mode(self) -> str:
+        """How the live view runs, for the status line and the summary."""
+        if self.live is None:
+            return "off (no viewer sink)"
+        if self.live.max_share is not None:
+            return f"≤ {100 * self.live.max_share:.0f} % of the time"
+        return f"≤ {self.live.rate_hz:g} Hz"
+
+    def _source_status(self) -> str:
+        """Where the scenes come from: the capture rate, or how far a --data folder was read."""
+        p = self.pipeline.stats()
+        if not self.opts.data_dir:
+            return f"capture {p['capture_rate']:.1f} fps"
+        n = int(p.get("source_scenes", 0))
+        read = min(int(p.get("source_replayed", 0)), n)
+        if p.get("source_done"):
+            return f"scenes read {n}/{n} (source stopped)"
+        if self.feed is not None and self.feed.refills:
+            return f"scenes read {int(p.get('source_replayed', 0))} (1 more every " \
+                   f"{self.feed.refill_every} steps)"
+        return f"scenes read {read}/{n}"
+
+    def _cpu_status(self) -> str:
+        """Each thread group's share of the CPU the process used since the last status line."""
+        now = self.cpu.sample()
+        if now is None:
+            return "CPU shares not measured on this platform"
+        t = time.monotonic()
+        self._cpu_hist.append((t, now))
+        t0, before = self._cpu_hist[0]
+        spent = sum(now.values()) - sum(before.values())
+        if t - t0 <= 0 or spent <= 0:
+            return "CPU -"
+        cores = spent / (t - t0)
+        return (f"CPU {cores:.1f} core(s): "
+                + " ".join(f"{k} {100 * v:.0f}%" for k, v in shares(now, before).items()))
 
     def _status_line(self) -> str:
         st = self.loop.stats
@@ -360,7 +441,7 @@ class Daemon:
             f"step {self.loop.trainer.step_count}",
             f"loss {loss:.4f}" if loss is not None else "loss -",
             f"{st.steps_per_s:.2f} steps/s",
-            f"capture {p['capture_rate']:.1f} fps",
+            self._source_status(),
             f"buffer {len(self.buffer)}/{self.buffer.capacity}",
             f"skipped {st.skipped_steps}",
             f"rollbacks {st.rollbacks}",
@@ -369,6 +450,8 @@ class Daemon:
         ]
         if st.live_metrics:
             parts.append(f"EPE {st.live_metrics['epe']:.2f} px")
+        parts.append(f"live view {self._live_mode()}")
+        parts.append(self._cpu_status())
         return ", ".join(parts)
 
     def _report_status(self) -> None:

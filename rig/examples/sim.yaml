@@ -16,7 +16,8 @@ buffer_capacity: 64
 finetune:            # the learner's own configs: online.trainer.TrainConfig, LossConfig, LoopConfig
   train: {preset: small, crop: [256, 512], batch: 2, lr: 1.0e-4}
   loss: {mode: full, w_photo: 1.0, w_unc: 0.01, w_mutual: 0.03, w_smooth: 0.03}
-  loop: {checkpoint_dir: checkpoints, checkpoint_every: 50, torch_threads: 1}
+  # torch_threads unset: 1 beside the live rig, one per core for --data (the source stops)
+  loop: {checkpoint_dir: checkpoints, checkpoint_every: 50}
   # live view (online.liveview.LiveViewConfig): infer (and draw the disparity) at 320×240; at
   # scale 4 (160×120) the default weights are off by ~56 px on the area-downscaled sim (its
   # texture is 4× finer per pixel than anything they were trained on), at 2 by 2.8, at 1 by 1.2

@@ -121,10 +121,16 @@ def run(args: argparse.Namespace) -> int:
     from calibration.rectify import Rectifier
     from calibration.report import build_report, format_report, preview_image, save_report
     from rig.app.config import load_rig, log_sim_seed
+    from rig.paths import check_output_dir, check_output_file
     from rig.views import rig_order
 
     board = parse_board(args.board)
     cfg = load_rig(args.rig) if args.rig else None
+    # the outputs, before minutes of collection and detection (the report and the preview
+    # go beside the calibration file)
+    check_output_file(args.output, "-o")
+    if args.collect:
+        check_output_dir(args.images, "--images")
     if args.collect:
         from calibration.collect import collect
 
@@ -169,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
     result = calibrate_rig(board, detections, sizes, size, margin, kind, fix_k3=args.fix_k3,
                            **kwargs)
     out = Path(args.output)
+    out.parent.mkdir(parents=True, exist_ok=True)  # checked creatable at the start
     save_calibration(result.calibration, out)
     report = build_report(result.calibration, result.detections)
     preview = _preview(result.calibration, result.detections, folders, Rectifier, preview_image)

@@ -15,9 +15,10 @@ import argparse
 import json
 import logging
 from dataclasses import replace
+from pathlib import Path
 
 from rig.app.commands.args import add_device_arg, add_rig_arg
-from rig.errors import ConfigError
+from rig.errors import ConfigError, DataError
 
 log = logging.getLogger("rigd.app.commands.finetune")
 
@@ -113,8 +114,13 @@ def run(args: argparse.Namespace) -> int:
         status = daemon.run(stop.event)
     print(format_summary(daemon.result), flush=True)
     if args.summary_json:
-        with open(args.summary_json, "w", encoding="utf-8") as f:
-            json.dump(daemon.result, f, indent=2, default=float)
+        path = Path(args.summary_json)
+        try:  # its folder may be new (checked creatable before the run)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(daemon.result, indent=2, default=float), encoding="utf-8")
+        except OSError as e:
+            raise DataError(f"--summary-json {str(path)!r}: cannot write it ({e.strerror or e}); "
+                            "the summary above holds the results") from None
     return status
 
 
@@ -140,12 +146,31 @@ def preflight(args: argparse.Namespace, cfg, stream) -> None:
         check_output_file(args.summary_json, "--summary-json")
 
 
+def cpu_line(result: dict) -> str:
+    """Where the run's CPU time went (the daemon's ``cpu_s``), the live view's mode and the
+    training rate; "" when per-thread times were not measured."""
+    cpu = result.get("cpu_s")
+    if not cpu:
+        return ""
+    total = sum(cpu.values()) or 1.0
+    parts = [f"{k} {v:.0f} s ({100 * v / total:.0f} %)" for k, v in cpu.items()]
+    rate = result.get("steps_per_s") or 0.0
+    return (f"  CPU {total:.0f} s: " + ", ".join(parts)
+            + f"; {result.get('torch_threads', '?')} torch thread(s), live view "
+            f"{result.get('live_view', '?')}"
+            + (f"; {rate:.3f} steps/s after the first step" if rate else ""))
+
+
 def format_summary(result: dict) -> str:
     """The closing lines: steps, checkpoints, and how the disparity error moved (sim rig)."""
+    kept = bool(result.get("kept_start_weights"))
+    reached = result.get("adapted_step") if kept else result.get("end_step")
     lines = [
         f"fine-tuned {result.get('steps_run', 0)} step(s): step {result.get('start_step')} → "
-        f"{result.get('end_step')} ({result.get('skipped_steps', 0)} skipped, "
-        f"{result.get('rollbacks', 0)} rollback(s)); stopped: {result.get('stop_reason')}",
+        f"{reached} ({result.get('skipped_steps', 0)} skipped, "
+        f"{result.get('rollbacks', 0)} rollback(s))"
+        + (", then kept the start weights" if kept else "")
+        + f"; stopped: {result.get('stop_reason')}",
         f"  {result.get('started_from', '')}",
         f"  capture errors {int(result.get('capture_errors', 0))}, "
         + (f"bad scenes skipped {int(result['source_bad_scenes'])}, "
@@ -156,11 +181,21 @@ def format_summary(result: dict) -> str:
         f" of {int(result.get('stream_submitted', 0))}",
     ]
     hb = result.get("heldback_loss") or {}
-    if "before" in hb and "after" in hb:
-        verdict = ("worse: rolled back to the start weights" if result.get("rolled_back_at_end")
-                   else "kept")
+    if kept and "before" in hb and "after" in hb:
+        lines.append(f"  kept the start weights (step {result.get('start_step')}): the run made "
+                     f"the held-back photometric loss worse, {hb['before']:.4f} → "
+                     f"{hb['after']:.4f}; latest.pt holds the start weights")
+    elif "before" in hb and "after" in hb:
         lines.append(f"  held-back photometric loss {hb['before']:.4f} → {hb['after']:.4f} "
-                     f"({verdict})")
+                     "(kept)")
+    if "source_done" in result:  # --data: how much of the folder was read, and how often
+        n, read = int(result.get("source_scenes", 0)), int(result.get("source_replayed", 0))
+        lines.append(f"  read each of the {n} scene(s) once, then stopped the source"
+                     if result["source_done"] else
+                     f"  read {read} scene(s) from a folder of {n} (larger than the buffer)")
+    cpu = cpu_line(result)
+    if cpu:
+        lines.append(cpu)
     if "recorded" in result:
         lines.append(f"  recorded {result['recorded']} scene(s)"
                      + (f", {result['record_duplicates']} duplicate(s) of recorded scenes not "

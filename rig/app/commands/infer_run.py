@@ -22,6 +22,7 @@ from online.checkpoint import load_network, resolve_checkpoint
 from online.fusion import fuse_sides
 from online.guide import scene_guides
 from online.network import LOG_SIGMA_LIMIT, match_many
+from online.sgbm import check_width
 from online.trainer import resolve_device
 from rig.app.commands.args import apply_threads
 from rig.errors import DataError
@@ -92,6 +93,12 @@ def run(args) -> int:
          for v, im in images.items()}
     guides = None
     if args.guide and net.guided:
+        # the hint's SGBM searches at least 16 px (online/proxy.py), and narrower images make
+        # OpenCV fail with a cv2.error, or crash outright
+        h, w = next(iter(images.values())).shape[:2]
+        check_width(w, 16, f"images {', '.join(paths.values())} ({w}×{h} px)",
+                    "pass larger images, or --no-guide to run the network without its "
+                    "StereoSGBM hint")
         guides = {v: g.to(device) for v, g in
                   scene_guides(images, {v: 1.0 for v in images if v != "center"}).items()}
     with torch.no_grad():
