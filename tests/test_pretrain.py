@@ -157,3 +157,21 @@ def test_sigterm_ends_the_run_with_a_checkpoint(tmp_path, monkeypatch, capsys):
     step = read_checkpoint(out / "last.pt")["trainer"]["step"]
     assert 1 <= step < 50  # stopped early, and saved where it stopped
     assert f"stopped by a signal at step {step}" in capsys.readouterr().out
+
+
+def test_status_summary_keeps_the_later_record_of_a_step(tmp_path):
+    from benchmarks.pretrain_status import main as status_main
+    from benchmarks.pretrain_status import read_log, summary
+
+    recs = [{"step": s, "dt": 1.0, "total": 2.0, "sup": 1.0} for s in (1, 2, 3)]
+    recs.append({"step": 2, "dt": 3.0, "total": 9.0, "sup": 5.0,  # a resumed run's repeat
+                 "val": {"things640": {"epe": 1.25, "bad2": 10.0}}})
+    log = tmp_path / "log.jsonl"
+    log.write_text("\n".join(json.dumps(r) for r in recs) + "\n{\"step\": 4, \"dt")  # torn
+    rows = read_log(log)
+    assert [r["step"] for r in rows] == [1, 2, 3] and rows[1]["total"] == 9.0
+    text = summary(rows, window=2)
+    assert "| 1–2 | 5.500 | 3.000 | 2.000 |" in text  # total, sup, dt of steps 1–2
+    assert "| 2 | 1.250 / 10.00 |" in text
+    assert status_main([str(tmp_path), "--write", "--window", "2"]) == 0
+    assert (tmp_path / "STATUS.md").read_text().endswith(text)
