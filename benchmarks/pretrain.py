@@ -259,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val-things", type=int, default=3, help="held-out things scenes (≤ 3)")
     ap.add_argument("--val-ideal", type=int, default=4, help="held-out ideal sim scenes")
+    ap.add_argument("--eval-only", action="store_true",
+                    help="validate the --init / --resume weights, log it, train nothing")
     ap.add_argument("--max-width", type=int, default=None,
                     help="render only the sizes up to this width (pretrain_scenes.SIZES)")
     return ap
@@ -291,6 +293,13 @@ def main(argv=None) -> int:
           f"{args.photos}", flush=True)
     t0 = time.monotonic()
     val_sets = validation_sets(args.photos, args.val_things, args.val_ideal)
+    if args.eval_only:
+        # the weights' validation without a step: the baseline row of a run's log
+        rec = {"step": trainer.step_count, "val": validate(trainer, val_sets), "eval_only": True}
+        with (out / "log.jsonl").open("a") as log:
+            log.write(json.dumps(rec) + "\n")
+        print(json.dumps(rec), flush=True)
+        return 0
     pool = ScenePool(args.pool, args.workers, args.photos, args.seed, trainer.step_count,
                      args.p_things, args.max_width)
     with contextlib.ExitStack() as stack:

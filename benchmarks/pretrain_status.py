@@ -20,20 +20,24 @@ TERMS = ("total", "sup", "sup_epe", "sup_nll", "photo", "dt")
 
 
 def read_log(path: Path) -> list[dict]:
-    """The records of ``path`` by step, a later record of a step replacing an earlier one;
-    a torn last line (the run was killed while writing) is skipped."""
-    by_step: dict[int, dict] = {}
+    """The records of ``path`` by step, a later record of a step replacing an earlier one
+    (--eval-only rows apart from training steps); a torn last line (the run was killed while
+    writing) is skipped."""
+    by_step: dict[tuple[int, bool], dict] = {}
     for line in Path(path).read_text().splitlines():
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
             continue
-        by_step[int(rec["step"])] = rec
+        # an --eval-only row (the weights before step N+1) does not replace step N's record
+        by_step[(int(rec["step"]), "dt" in rec)] = rec
     return [by_step[k] for k in sorted(by_step)]
 
 
 def summary(records: list[dict], window: int = 250) -> str:
     """Markdown tables: training terms per ``window`` steps, then the validations."""
+    vals = [r for r in records if "val" in r]
+    records = [r for r in records if "dt" in r]  # training steps (not --eval-only rows)
     if not records:
         return "no steps logged yet\n"
     first, last = records[0]["step"], records[-1]["step"]
@@ -44,9 +48,8 @@ def summary(records: list[dict], window: int = 250) -> str:
     lines += ["| steps | " + " | ".join(terms) + " |", "|---" * (len(terms) + 1) + "|"]
     for lo in range(0, len(records), window):
         chunk = records[lo:lo + window]
-        vals = [f"{np.mean([r[t] for r in chunk if t in r]):.3f}" for t in terms]
-        lines.append(f"| {chunk[0]['step']}–{chunk[-1]['step']} | " + " | ".join(vals) + " |")
-    vals = [r for r in records if "val" in r]
+        means = [f"{np.mean([r[t] for r in chunk if t in r]):.3f}" for t in terms]
+        lines.append(f"| {chunk[0]['step']}–{chunk[-1]['step']} | " + " | ".join(means) + " |")
     if vals:
         sets = list(vals[0]["val"])
         lines += ["", "validation (unguided, center→right, EPE px / Bad-2 %):", "",

@@ -125,6 +125,11 @@ def test_run_resumes_from_last_checkpoint(tmp_path, monkeypatch):
     assert steps == [1, 2, 3]
     rec = json.loads((out / "log.jsonl").read_text().splitlines()[-1])
     assert rec["sup"] > 0 and "photo" in rec  # supervised and self-supervised terms
+    # --eval-only logs a validation of the weights and takes no step
+    assert main(common + ["--steps", "9", "--resume", "--eval-only", "--val-ideal", "1"]) == 0
+    rec = json.loads((out / "log.jsonl").read_text().splitlines()[-1])
+    assert rec["step"] == 3 and rec["eval_only"] and rec["val"]["ideal640"]["epe"] > 0
+    assert read_checkpoint(out / "last.pt")["trainer"]["step"] == 3
 
 
 def test_signal_sets_the_stop_event_and_handlers_come_back():
@@ -166,11 +171,14 @@ def test_status_summary_keeps_the_later_record_of_a_step(tmp_path):
     recs = [{"step": s, "dt": 1.0, "total": 2.0, "sup": 1.0} for s in (1, 2, 3)]
     recs.append({"step": 2, "dt": 3.0, "total": 9.0, "sup": 5.0,  # a resumed run's repeat
                  "val": {"things640": {"epe": 1.25, "bad2": 10.0}}})
+    recs.insert(0, {"step": 0, "eval_only": True,  # the weights before training
+                    "val": {"things640": {"epe": 2.5, "bad2": 30.0}}})
     log = tmp_path / "log.jsonl"
     log.write_text("\n".join(json.dumps(r) for r in recs) + "\n{\"step\": 4, \"dt")  # torn
     rows = read_log(log)
-    assert [r["step"] for r in rows] == [1, 2, 3] and rows[1]["total"] == 9.0
+    assert [r["step"] for r in rows] == [0, 1, 2, 3] and rows[2]["total"] == 9.0
     text = summary(rows, window=2)
+    assert "| 0 | 2.500 / 30.00 |" in text and "steps 1–3" in text
     assert "| 1–2 | 5.500 | 3.000 | 2.000 |" in text  # total, sup, dt of steps 1–2
     assert "| 2 | 1.250 / 10.00 |" in text
     assert status_main([str(tmp_path), "--write", "--window", "2"]) == 0
