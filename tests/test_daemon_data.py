@@ -195,3 +195,24 @@ def test_a_run_that_made_the_held_back_loss_worse_says_it_kept_the_start_weights
                     "latest.pt holds the start weights"]
     assert not any(ln.startswith("  held-back photometric loss") for ln in summary)  # one line
     json.dumps(r, default=float)  # what --summary-json writes
+
+
+def test_with_a_viewer_sink_the_live_view_shows_the_stored_scenes_at_a_bounded_share(tmp_path):
+    from online.stream import StreamConfig
+
+    data = tmp_path / "scenes"
+    _record(data, 3)
+    cfg = load_rig(tiny_rig(tmp_path))
+    rrd = tmp_path / "view" / "run.rrd"  # a new folder: made for it
+    d = Daemon(cfg, DaemonOptions(data_dir=str(data), stream=StreamConfig(sink="save",
+                                                                          path=str(rrd))),
+               notifier=Notifier(None))
+    _run_until(d, lambda d: d.live is not None and d.live.shown >= 2
+               and d.loop.stats.steps_run >= 1)
+    r = d.result
+    assert r["source_replayed"] == 3 and r["source_done"] == 1.0  # shown again, never re-read
+    assert d.live.max_share == cfg.finetune.live.data_share == 0.1
+    assert r["live_view"] == "≤ 10 % of the time" and r["live_shown"] >= 2
+    assert r["cpu_s"]["live view"] > 0
+    assert "live view ≤ 10 % of the time" in d._status_line()
+    assert rrd.is_file() and rrd.stat().st_size > 0

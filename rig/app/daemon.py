@@ -419,7 +419,7 @@ class Daemon:
         return f"scenes read {read}/{n}"
 
     def _cpu_status(self) -> str:
-        """Each thread group's share of the CPU the process used since the last status line."""
+        """Each thread group's share of the CPU the process used over about one log period."""
         now = self.cpu.sample()
         if now is None:
             return "CPU shares not measured on this platform"

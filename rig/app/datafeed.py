@@ -13,6 +13,9 @@ this gate before each read:
 - a larger folder fills the buffer, then reads one more scene (which replaces the oldest)
   every ``refill_every`` training steps, going round the folder for as long as the run lasts:
   every scene gets its turn, and labelling costs one scene per ``refill_every`` steps.
+
+:class:`StoredScenes` feeds the live view (when a viewer sink is set) with the stored scenes
+in turn, in place of the pipeline's newest grab, which no longer changes once the source stops.
 """
 
 from __future__ import annotations
