@@ -51,11 +51,19 @@ class _DilatedBlock(nn.Module):
         super().__init__()
         self.a = nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation)
         self.b = nn.Conv2d(ch, ch, 3, padding=1)
+        # The dilated conv on NCHW input: oneDNN's AVX-512 bf16 weight gradient of a dilated
+        # conv on NHWC input is garbage for some channel counts (online/numerics.py, which
+        # sets this where its probe finds the kernel broken). Off: ~25 % of a step on AMX.
+        self.nchw = False
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.nchw:
+            a = self.a(x.contiguous()).contiguous(memory_format=torch.channels_last)
+        else:
+            a = self.a(x)
         # in place: neither a conv's nor an add's backward needs its output, and the two
         # allocations per block were ~10 % of its forward + backward at full resolution
-        return F.leaky_relu_(x + self.b(F.leaky_relu_(self.a(x), 0.2)), 0.2)
+        return F.leaky_relu_(x + self.b(F.leaky_relu_(a, 0.2)), 0.2)
 
 
 class RefineStage(nn.Module):

@@ -11,18 +11,27 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import logging
 import math
 import os
+import threading
 from dataclasses import asdict, dataclass, field, fields
 
 import torch
 from torch import Tensor, nn
 
+from online import numerics
 from online.guide import drop_guide, pair_guides
 from online.multiscopic import LossConfig, loss_views, multiscopic_loss
 from online.network import MultiscopicNet, get_preset, match_many, with_max_disp
 from online.supervised import SupervisedConfig, add_supervised
 from rig.errors import ConfigError
+
+log = logging.getLogger("rigd.online.trainer")
+
+# Non-finite steps in a row under CPU bf16 after which the trainer goes on in float32 (once).
+BF16_FALLBACK_AFTER = 3
+_announced: list[numerics.Bf16Plan] = []  # the plans this process has logged
 
 # TrainConfig.trainable → the parameter-name prefixes that train (() = all of them)
 TRAINABLE: dict[str, tuple[str, ...]] = {
@@ -41,7 +50,10 @@ class TrainConfig:
     crop: tuple[int, int] = (256, 512)  # (H, W), the same window in every view
     loss: LossConfig = field(default_factory=LossConfig)
     amp: bool = True  # CUDA only: bf16 autocast where supported, else fp16 with a GradScaler
-    cpu_bf16: bool = True  # CPU only: bf16 autocast of the convolutions (regression stays fp32)
+    # CPU only: bf16 autocast of the convolutions (the regression stays fp32). "auto": where
+    # the numerics guard (online/numerics.py) finds the bf16 step right on this CPU, checked
+    # once per machine before the first step; True: bf16 without the check; False: float32.
+    cpu_bf16: bool | str = "auto"
     grad_clip: float | None = 10.0
     # Fine-tuning: keep BatchNorm on its running statistics (no update). Online steps see one
     # small batch of one scene at a time; letting BN re-estimate its statistics from that
@@ -71,6 +83,11 @@ class TrainConfig:
         self.betas = tuple(self.betas)
         self.crop = tuple(self.crop)
         get_preset(self.preset)
+        bf16 = {"auto": "auto", "true": True, "false": False}.get(str(self.cpu_bf16).lower())
+        if bf16 is None:
+            raise ConfigError(f"train cpu_bf16: expected true, false or auto, got "
+                              f"{self.cpu_bf16!r}")
+        self.cpu_bf16 = bf16
         if self.lr <= 0 or self.batch < 1:
             raise ConfigError(f"train config: expected lr > 0 and batch ≥ 1, got lr {self.lr}, "
                               f"batch {self.batch}")
@@ -158,8 +175,13 @@ class Trainer:
         self._amp_dtype = None
         if cuda and cfg.amp:
             self._amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-        elif self.device.type == "cpu" and cfg.cpu_bf16:
+        elif self.device.type == "cpu" and cfg.cpu_bf16 is not False:
             self._amp_dtype = torch.bfloat16
+        # CPU bf16 is settled by the numerics guard before the first step or prediction
+        self._precision_pending = self.device.type == "cpu" and self._amp_dtype is not None
+        self._precision_lock = threading.Lock()
+        self.bf16_plan: numerics.Bf16Plan | None = None
+        self._nonfinite_run = 0
         # fp16 needs loss scaling; bf16 has float32's range and does not
         self.scaler = torch.amp.GradScaler("cuda", enabled=self._amp_dtype == torch.float16)
         self.step_count = 0
@@ -167,7 +189,49 @@ class Trainer:
 
     # -- internals -------------------------------------------------------------------------
 
+    @property
+    def precision(self) -> str:
+        """The precision path of the next step: "bf16", "fp16" or "fp32" (autocast off)."""
+        self._settle_precision()
+        return {torch.bfloat16: "bf16", torch.float16: "fp16"}.get(self._amp_dtype, "fp32")
+
+    def _settle_precision(self) -> None:
+        """On CPU, before the first bf16 step or prediction of this trainer: the numerics
+        guard's plan for this CPU (cached per machine, online/numerics.py) — the dilated
+        convolutions' layout workaround where its probe finds the kernel broken, and float32
+        where the bf16 step disagrees with it (``cpu_bf16: auto``)."""
+        if not self._precision_pending:
+            return
+        with self._precision_lock:
+            if not self._precision_pending:
+                return
+            plan = numerics.cpu_bf16_plan(self.net.preset, check=self.cfg.cpu_bf16 == "auto")
+            numerics.set_nchw_dilated(self.net, plan.nchw_dilated)
+            where = f"{numerics.cpu_model()}, oneDNN ISA {numerics.onednn_isa()}"
+            self.bf16_plan = plan
+            self._precision_pending = False
+            if not plan.bf16:
+                self._amp_dtype = None
+            if plan in _announced:  # one line per process, not one per trainer
+                return
+            _announced.append(plan)
+            if plan.nchw_dilated:
+                log.info("CPU bf16: the dilated convolutions run on NCHW input (oneDNN's bf16 "
+                         "weight gradient of a dilated conv on NHWC input is wrong on %s)",
+                         where)
+            if not plan.bf16:
+                log.warning("CPU bf16 off, training in float32: %s on %s; set train.cpu_bf16: "
+                            "true to force bf16, false to skip this check", plan.reason, where)
+
+    def _fall_back_to_fp32(self) -> None:
+        """A run of non-finite steps under CPU bf16: float32 from now on (once, logged)."""
+        self._amp_dtype = None
+        log.warning("%d non-finite steps in a row under CPU bf16: training in float32 from now "
+                    "on (set train.cpu_bf16: false to start there)", self._nonfinite_run)
+        self._nonfinite_run = 0
+
     def _autocast(self):
+        self._settle_precision()
         if self._amp_dtype is None:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=self._amp_dtype)
@@ -264,8 +328,13 @@ class Trainer:
             if self.scaler.is_enabled():
                 self.scaler.update()
             self.skipped_steps += 1
+            self._nonfinite_run += 1
+            if (self.device.type == "cpu" and self._amp_dtype is not None
+                    and self._nonfinite_run >= BF16_FALLBACK_AFTER):
+                self._fall_back_to_fp32()
             result["skipped"] = 1.0
             return result
+        self._nonfinite_run = 0
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.step_count += 1

@@ -41,6 +41,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--workers", type=int, default=1, help="data loader processes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-amp", action="store_true", help="no mixed precision (CUDA) / bf16 (CPU)")
+    p.add_argument("--cpu-bf16", choices=("auto", "true", "false"), default="auto",
+                   help="CPU bf16 autocast: auto (where the numerics check finds it right on "
+                        "this CPU, checked once per machine), true (without the check), false")
     add_device_arg(p)
     p.set_defaults(func=run)
 

@@ -97,7 +97,7 @@ def run(args) -> int:
         device = f"cuda:{torch.cuda.current_device()}"
     cfg = TrainConfig(preset=args.preset, max_disp=args.max_disp, lr=args.lr, batch=args.batch,
                       crop=tuple(args.crop), loss=_loss_config(args),
-                      amp=not args.no_amp, cpu_bf16=not args.no_amp)
+                      amp=not args.no_amp, cpu_bf16=False if args.no_amp else args.cpu_bf16)
     out = check_output_dir(args.out, "--out")  # before minutes of training, not after
     last = out / "last.pt"
     scenes, _ = good_scenes(args.data)  # bad ones skipped, counted, before any worker starts
