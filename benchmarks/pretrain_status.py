@@ -43,7 +43,16 @@ def summary(records: list[dict], window: int = 250) -> str:
     first, last = records[0]["step"], records[-1]["step"]
     lines = [f"steps {first}–{last} ({len(records)} logged); mean step "
              f"{np.mean([r['dt'] for r in records[-window:]]):.2f} s over the last "
-             f"{min(window, len(records))}", ""]
+             f"{min(window, len(records))}"]
+    renders = [r["render_s"] for r in records if "render_s" in r]
+    if renders:
+        # the renderer runs beside the steps; what the loop itself waits is pool_s
+        step_s = float(np.mean([r["dt"] for r in records]))
+        wait_s = float(np.mean([r.get("pool_s", 0.0) for r in records]))
+        lines.append(f"renders: {len(renders)}, {np.mean(renders):.2f} s each in the worker; "
+                     f"the loop waits {wait_s:.4f} s a step for them ({wait_s / step_s:.2%} "
+                     f"of the step)")
+    lines.append("")
     terms = [t for t in TERMS if any(t in r for r in records)]
     lines += ["| steps | " + " | ".join(terms) + " |", "|---" * (len(terms) + 1) + "|"]
     for lo in range(0, len(records), window):

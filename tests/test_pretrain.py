@@ -168,7 +168,8 @@ def test_status_summary_keeps_the_later_record_of_a_step(tmp_path):
     from benchmarks.pretrain_status import main as status_main
     from benchmarks.pretrain_status import read_log, summary
 
-    recs = [{"step": s, "dt": 1.0, "total": 2.0, "sup": 1.0} for s in (1, 2, 3)]
+    recs = [{"step": s, "dt": 1.0, "total": 2.0, "sup": 1.0, "pool_s": 0.01} for s in (1, 2, 3)]
+    recs[0]["render_s"] = 4.0
     recs.append({"step": 2, "dt": 3.0, "total": 9.0, "sup": 5.0,  # a resumed run's repeat
                  "val": {"things640": {"epe": 1.25, "bad2": 10.0}}})
     recs.insert(0, {"step": 0, "eval_only": True,  # the weights before training
@@ -179,6 +180,8 @@ def test_status_summary_keeps_the_later_record_of_a_step(tmp_path):
     assert [r["step"] for r in rows] == [0, 1, 2, 3] and rows[2]["total"] == 9.0
     text = summary(rows, window=2)
     assert "| 0 | 2.500 / 30.00 |" in text and "steps 1–3" in text
+    # the loop waited (0.01 + 0 + 0.01) / 3 s of a (1 + 3 + 1) / 3 s step
+    assert "renders: 1, 4.00 s each" in text and "(0.40% of the step)" in text
     assert "| 1–2 | 5.500 | 3.000 | 2.000 |" in text  # total, sup, dt of steps 1–2
     assert "| 2 | 1.250 / 10.00 |" in text
     assert status_main([str(tmp_path), "--write", "--window", "2"]) == 0
