@@ -17,8 +17,10 @@ The issue's bar: the unguided Bad-2 falls by ≥ 30 %, the guided Bad-2 does not
 
 Sets: ``middlebury`` (the nine shared triplets; 9 scenes with --holdout-every 4: two held back),
 ``kitti2015`` (the shared frames), ``kitti2012`` ($RIGD_EVAL_DATA) — the KITTI sets have three
-frames, too few for a held-back scene, so their runs have no guard. About 2 s per step on one
-core of the development machine: run it in the background (nohup) for 200 steps.
+frames, too few to hold one back (fewer than 2·K), so their guard scores the training scenes
+themselves. 0.1–0.8 steps/s on one core of the development machine (Middlebury: 34 min for
+200 steps on the shared machine; KITTI 2012 at half size: 4 min): run it in the background
+(nohup).
 """
 
 from __future__ import annotations
