@@ -310,8 +310,10 @@ class FinetuneLoop:
         make_reference: Callable[[], object] | None = None,
         on_frame: Callable[[object], object] | None = None,
         device=None,
+        on_exit: Callable[[], object] | None = None,
     ):
         self.cfg = cfg
+        self.on_exit = on_exit  # run last on the training thread (the daemon's CPU ledger)
         self.buffer = buffer
         self.trainer = trainer
         self.on_frame = on_frame
@@ -411,6 +413,8 @@ class FinetuneLoop:
             self.failed = e
             log.exception("finetune: the training thread failed")
         finally:
+            if self.on_exit is not None:
+                self.on_exit()
             self.done.set()
 
     def _one_step(self) -> None:

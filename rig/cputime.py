@@ -51,6 +51,7 @@ class CpuLedger:
         self.pool_group = pool_group
         self._start = thread_cpu_s() or {}
         self._seen: dict[int, tuple[str, float]] = {}  # tid → (group, last CPU s minus start)
+        self._lock = threading.Lock()  # a thread about to end samples itself (see the daemon)
 
     def names(self) -> list[str]:
         """Every group this ledger reports, in a stable order."""
@@ -72,11 +73,12 @@ class CpuLedger:
         if now is None:
             return None
         named = {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
-        for tid, cpu in now.items():
-            self._seen[tid] = (self._group(named.get(tid)), cpu - self._start.get(tid, 0.0))
-        out = dict.fromkeys(self.names(), 0.0)
-        for group, cpu in self._seen.values():
-            out[group] += max(0.0, cpu)
+        with self._lock:
+            for tid, cpu in now.items():
+                self._seen[tid] = (self._group(named.get(tid)), cpu - self._start.get(tid, 0.0))
+            out = dict.fromkeys(self.names(), 0.0)
+            for group, cpu in self._seen.values():
+                out[group] += max(0.0, cpu)
         return out
 
 

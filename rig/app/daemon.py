@@ -210,8 +210,11 @@ class Daemon:
         def reference():
             return Trainer(tcfg, device=device)
 
+        # the ledger samples the training thread as it ends: Linux forgets an ended thread's
+        # CPU time, and a short run's last steps would go uncounted
         self.loop = FinetuneLoop(lcfg, self.buffer, trainer, make_reference=reference,
-                                 on_frame=self.stream.submit, device=device)
+                                 on_frame=self.stream.submit, device=device,
+                                 on_exit=self.cpu.sample)
         record = None
         if self.opts.record_dir:
             from capture.recorder import SceneWriter
@@ -322,6 +325,7 @@ class Daemon:
         guard.start()
         log.info("stopping (%s)", self.stop_reason)
         self.notifier.stopping(f"stopping: {self.stop_reason}")
+        self.cpu.sample()  # the capture and live-view threads' CPU, before they end
 
         def left() -> float:
             return bound - (time.monotonic() - t0)
