@@ -48,7 +48,9 @@ from online.multiscopic import LossConfig
 from online.trainer import TrainConfig, Trainer
 from rig.malloc import keep_freed_memory
 
-#: Seeds of training scenes are below this; validation scenes use seeds from it on.
+#: Seeds of training scenes are in [TRAIN_SEED_BASE, VAL_SEED_BASE); validation scenes use
+#: seeds from VAL_SEED_BASE on, and the ideal sim's seed 777.
+TRAIN_SEED_BASE = 1_000_000
 VAL_SEED_BASE = 900_000_000
 DIVISOR = 16
 
@@ -149,12 +151,14 @@ class ScenePool:
     and keeps up to ``workers`` renders in flight."""
 
     def __init__(self, size: int, workers: int, photo_dir: str | None, seed: int,
-                 start_step: int, p_things: float = 0.85, max_width: int | None = None):
+                 start_step: int, p_things: float = 0.85, max_width: int | None = None,
+                 p_ideal: float = 0.0):
         self.size = size
         self.max_width = max_width
         self.scenes: deque[RenderedScene] = deque()
         self.photo_dir = photo_dir
         self.p_things = p_things
+        self.p_ideal = p_ideal
         # scene seeds: a stream per (run seed, start step), so a resumed run draws new scenes
         self._rng = np.random.default_rng(np.random.SeedSequence([seed, 5, start_step]))
         self._serial = 0
@@ -166,9 +170,13 @@ class ScenePool:
         self.render_s: list[float] = []
 
     def _spec(self) -> SceneSpec:
-        seed = (self._start * 1000 + self._serial) % VAL_SEED_BASE
+        # from TRAIN_SEED_BASE up: never the ideal validation's seed 777 (an ideal spec of
+        # that seed would be the validation scene itself)
+        seed = TRAIN_SEED_BASE + (self._start * 1000 + self._serial) % (
+            VAL_SEED_BASE - TRAIN_SEED_BASE)
         self._serial += 1
-        return draw_spec(self._rng, seed, self.photo_dir, self.p_things, self.max_width)
+        return draw_spec(self._rng, seed, self.photo_dir, self.p_things, self.max_width,
+                         self.p_ideal)
 
     def _add(self, scenes: list[RenderedScene]) -> None:
         for s in scenes:
@@ -253,6 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--min-pool", type=int, default=24, help="scenes before the first step")
     ap.add_argument("--p-things", type=float, default=0.85,
                     help="share of things scenes (the rest: the live sim's planes)")
+    ap.add_argument("--p-ideal", type=float, default=0.15,
+                    help="share of scenes drawn as the ideal live sim exactly (rehearsal: "
+                         "the ideal-sim bar must hold); the rest per --p-things")
     ap.add_argument("--checkpoint-every", type=int, default=50)
     ap.add_argument("--keep-every", type=int, default=1000)
     ap.add_argument("--eval-every", type=int, default=250)
@@ -301,7 +312,7 @@ def main(argv=None) -> int:
         print(json.dumps(rec), flush=True)
         return 0
     pool = ScenePool(args.pool, args.workers, args.photos, args.seed, trainer.step_count,
-                     args.p_things, args.max_width)
+                     args.p_things, args.max_width, args.p_ideal)
     with contextlib.ExitStack() as stack:
         stack.callback(pool.close)
         stop = stack.enter_context(stop_on_signals())

@@ -50,10 +50,27 @@ class SceneSpec:
         return f"{self.style}{self.width}-{self.seed}"
 
 
+def ideal_spec(seed: int) -> SceneSpec:
+    """The live sim's defaults exactly (SimConfig(): 640×480, focal 560 px, depths 0.5–8 m,
+    6 planes, realism 0): the distribution of the ideal-sim bar (EPE ≤ 0.5 px), rehearsed so
+    that pretraining on other scenes does not forget it."""
+    from capture.sim import SimConfig
+
+    c = SimConfig()
+    fb = c.focal_px * c.baseline_m
+    return SceneSpec(seed, "planes", c.width, c.height, (1,), c.focal_px,
+                     d_max=fb / c.min_depth_m, d_min=fb / c.max_depth_m,
+                     n_surfaces=c.n_surfaces, realism=0.0, photo_dir=None)
+
+
 def draw_spec(rng: np.random.Generator, seed: int, photo_dir: str | None,
-              p_things: float = 0.85, max_width: int | None = None) -> SceneSpec:
+              p_things: float = 0.85, max_width: int | None = None,
+              p_ideal: float = 0.0) -> SceneSpec:
     """A random SceneSpec (module docstring); ``seed`` seeds its render; max_width: draw
-    only from the SIZES up to that width (the weights renormalised)."""
+    only from the SIZES up to that width (the weights renormalised); p_ideal: share of
+    :func:`ideal_spec` scenes (drawn first; the rest as above)."""
+    if p_ideal > 0 and rng.random() < p_ideal:
+        return ideal_spec(seed)
     ok = [i for i, s in enumerate(SIZES) if max_width is None or s[0] <= max_width]
     if not ok:
         raise ValueError(f"max_width: expected ≥ {min(s[0] for s in SIZES)}, got {max_width}")

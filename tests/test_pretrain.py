@@ -19,7 +19,16 @@ from benchmarks.pretrain import (
     sample_gt_batch,
     stop_on_signals,
 )
-from benchmarks.pretrain_scenes import SIZES, RenderedScene, SceneSpec, draw_spec, render_spec
+from benchmarks.pretrain_scenes import (
+    SIZES,
+    RenderedScene,
+    SceneSpec,
+    draw_spec,
+    ideal_spec,
+    render_spec,
+    sim_config,
+)
+from capture.sim import SimConfig
 from online.checkpoint import read_checkpoint
 
 
@@ -62,6 +71,17 @@ def test_specs_stay_in_the_nets_range_and_sizes():
     assert all(s.d_max < 64 and 0.5 <= s.d_min < s.d_max for s in specs)
     assert {s.width for s in specs} == {w for w, _, _ in SIZES}
     assert 0.7 < np.mean([s.style == "things" for s in specs]) < 0.95
+    ideal = [draw_spec(rng, i, None, p_ideal=0.5) for i in range(200)]
+    share = np.mean([s.realism == 0 and s.style == "planes" and s.n_surfaces == 6
+                     and (s.width, s.focal_px, s.factors) == (640, 560.0, (1,)) for s in ideal])
+    assert 0.4 < share < 0.7  # the ideal specs plus the few random ones that look alike
+
+    # an ideal spec renders the live sim's default configuration
+    c, d = sim_config(ideal_spec(5)), SimConfig()
+    assert c.min_depth_m == pytest.approx(d.min_depth_m)
+    assert c.max_depth_m == pytest.approx(d.max_depth_m)
+    assert (c.width, c.height, c.focal_px, c.n_surfaces, c.realism, c.style) == (
+        d.width, d.height, d.focal_px, d.n_surfaces, d.realism, d.style)
     small = [draw_spec(rng, i, None, max_width=320) for i in range(10)]
     assert {s.width for s in small} == {320}
     with pytest.raises(ValueError, match="max_width"):
@@ -88,14 +108,15 @@ def test_pool_rotates_oldest_out(monkeypatch):
         return [ramp_scene(name=f"{spec.seed}/1"), ramp_scene(24, 40, f"{spec.seed}/2")]
 
     monkeypatch.setattr(pretrain, "render_spec", fake_render)
-    pool = ScenePool(size=5, workers=0, photo_dir=None, seed=0, start_step=7)
+    pool = ScenePool(size=5, workers=0, photo_dir=None, seed=0, start_step=0)
     for _ in range(4):
         pool.refill()
     assert len(pool.scenes) == 5
     assert [s.name for s in pool.scenes][0] == f"{made[1]}/2"  # the first render's left first
     assert len(set(made)) == 4
+    assert min(made) >= pretrain.TRAIN_SEED_BASE > 777  # never the ideal validation's seed
     assert pool.refill(submit=False) == 0  # inline pool: nothing rendered when not asked
-    other = ScenePool(size=5, workers=0, photo_dir=None, seed=0, start_step=8)
+    other = ScenePool(size=5, workers=0, photo_dir=None, seed=0, start_step=1)
     other.refill()
     assert made[-1] not in made[:4]  # a resumed run (another start step) draws new scenes
 
