@@ -207,3 +207,7 @@ def test_status_summary_keeps_the_later_record_of_a_step(tmp_path):
     assert "| 2 | 1.250 / 10.00 |" in text
     assert status_main([str(tmp_path), "--write", "--window", "2"]) == 0
     assert (tmp_path / "STATUS.md").read_text().endswith(text)
+    (tmp_path / "STATUS_NOTES.md").write_text("# notes\nkeep an eye on ideal640\n")
+    assert status_main([str(tmp_path), "--write", "--window", "2"]) == 0
+    status = (tmp_path / "STATUS.md").read_text()
+    assert status.startswith("# notes\nkeep an eye on ideal640\n\n") and status.endswith(text)
