@@ -22,7 +22,15 @@ forward, 30 s forward+backward per pair in the authors' code): it runs at 256×5
 unless ``--paper-large``; ``--quick`` keeps one repeat, the small preset's bf16 variant and the
 paper preset's forward.
 
+Per CPU class (oneDNN picks its kernels by ISA; ``ONEDNN_MAX_CPU_ISA`` makes this machine run
+another class's): the table's notes and JSON give the CPU model, the ISA oneDNN dispatches, and
+the precision path the numerics guard (online/numerics.py) chose for training here; ``--quick``
+keeps bf16 and fp32 rows of the training and fine-tuning steps, whose ratio is the figure per
+class in docs/RESULTS.md §1.
+
     python -m benchmarks.bench_network [--quick] [--repeat N] [--threads 2] [--paper-large]
+    ONEDNN_MAX_CPU_ISA=AVX512_CORE_BF16 python -m benchmarks.bench_network --quick \
+        --size 256x512 --out bench_network_avx512_core_bf16
 """
 
 from __future__ import annotations
@@ -36,7 +44,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import report
-from online import native
+from online import native, numerics
 from online.guide import scene_guides
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
@@ -129,6 +137,28 @@ def bench_net(preset: str | NetPreset, variant: str, mv, repeat: int, step: bool
     return out
 
 
+def precision_ab(mv, kind: str, rounds: int) -> dict[str, float]:
+    """The small preset's ``kind`` step (STEP_KINDS) in bf16 and in fp32 (both channels_last),
+    alternating in one process for ``rounds`` rounds after a warm-up of each: min wall seconds of
+    each, and their ratio. Alternating keeps a load that drifts over the run out of the ratio."""
+    trainers = {v: _trainer("small", *VARIANTS[v], **STEP_KINDS[kind])
+                for v in ("bf16+cl3d", "fp32+cl3d")}
+    images = _tensors(mv)
+    proxy, keep = multiscopic_proxy(mv.images, {"left": 1.0, "right": 1.0})
+    batch = {"images": images, "scales": {"left": torch.ones(1), "right": torch.ones(1)},
+             "proxy": torch.from_numpy(proxy)[None, None],
+             "proxy_keep": torch.from_numpy(keep)[None, None]}
+    times: dict[str, list[float]] = {v: [] for v in trainers}
+    for i in range(rounds + 1):
+        for v, tr in trainers.items():
+            t0 = time.perf_counter()
+            tr.step(batch)
+            if i:
+                times[v].append(time.perf_counter() - t0)
+    b, f = min(times["bf16+cl3d"]), min(times["fp32+cl3d"])
+    return {"bf16_s": b, "fp32_s": f, "ratio": b / f, "rounds": rounds}
+
+
 def bf16_accuracy(steps: int) -> dict:
     """Train small briefly (fp32) on sim scenes, then EPE of the same weights in fp32 vs bf16."""
     from capture.sim import SimConfig, SimRig
@@ -163,6 +193,10 @@ def main() -> None:
                     help="torch threads (use 1 while other jobs share the CPU: 2 spin-waiting "
                          "OpenMP threads on a busy 2-core machine run many times slower)")
     ap.add_argument("--paper-large", action="store_true", help="also the paper preset at 384×1248")
+    ap.add_argument("--size", action="append", default=None,
+                    help="HxW to run (repeatable; default 256x512 and 384x1248)")
+    ap.add_argument("--out", default="bench_network",
+                    help="result name: benchmarks/results/<out>.json (one per CPU class)")
     ap.add_argument("--repeat", type=int, help="timed calls per row (min taken; default 1 with "
                     "--quick, else 3): one call's time varies by ±30 %% on this shared CPU")
     args = ap.parse_args()
@@ -171,15 +205,31 @@ def main() -> None:
     repeat = args.repeat or (1 if args.quick else 3)
     rows, notes = [], []
     load0 = os.getloadavg()[0]
-    for h, w in SIZES:
+    sizes = [tuple(int(x) for x in s.split("x")) for s in args.size] if args.size else SIZES
+    plan = numerics.cpu_bf16_plan("small")
+    cpu = {"cpu_model": numerics.cpu_model(), "onednn_isa": numerics.onednn_isa(),
+           "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA", ""),
+           "aten_cpu_capability": os.environ.get("ATEN_CPU_CAPABILITY", ""),
+           "guard_precision": "bf16" if plan.bf16 else "fp32",
+           "guard_nchw_dilated": plan.nchw_dilated, "guard_reason": plan.reason,
+           "torch": torch.__version__}
+    notes.append(f"CPU {cpu['cpu_model']}, oneDNN ISA {cpu['onednn_isa']}"
+                 + (f" (capped by ONEDNN_MAX_CPU_ISA={cpu['onednn_max_cpu_isa']})"
+                    if cpu["onednn_max_cpu_isa"] else "")
+                 + f"; the guard trains in {cpu['guard_precision']}"
+                 + (" with the dilated convs on NCHW" if plan.nchw_dilated else "")
+                 + f": {plan.reason}")
+    for h, w in sizes:
         mv = _scene(h, w)
         c, r = mv.images["center"], mv.images["right"]
         sg = time_it(lambda c=c, r=r: sgbm_disparity(c, r, 64), repeat, warmup=1)
         base = sg["min_s"]
         rows.append(["sgbm", f"{h}x{w}", "opencv", base, sg["cpu_s"], "", "", 1.0, "", ""])
-        small_variants = ["bf16+cl3d"] if args.quick else list(VARIANTS)
+        small_variants = ["fp32+cl3d", "bf16+cl3d"] if args.quick else list(VARIANTS)
         runs = [("small", v, "small", "train") for v in small_variants]
-        runs += [(f"small, {k} step", "bf16+cl3d", "small", k) for k in list(STEP_KINDS)[1:]]
+        runs += [(f"small, {k} step", v, "small", k) for k in list(STEP_KINDS)[1:2]
+                 for v in ("fp32+cl3d", "bf16+cl3d")]
+        runs += [(f"small, {k} step", "bf16+cl3d", "small", k) for k in list(STEP_KINDS)[2:]]
         runs.append(("small (coarse part only)", "bf16+cl3d", SMALL_COARSE, "train"))
         for label, variant, preset, kind in runs:
             res = bench_net(preset, variant, mv, repeat, step=True, step_kind=kind)
@@ -192,7 +242,13 @@ def main() -> None:
                 rows.append([f"{label}, guided (+ the proxy per frame)", f"{h}x{w}", variant,
                              fg["min_s"], fg["cpu_s"], "", "", fg["min_s"] / base, "",
                              res["params"]])
-        if (h, w) == SIZES[0] or args.paper_large:
+        for kind in list(STEP_KINDS)[:2]:
+            ab = precision_ab(mv, kind, max(3, repeat))
+            cpu[f"{kind}_ab_{h}x{w}"] = ab
+            notes.append(f"{h}x{w} {kind} step, bf16 and fp32 alternating ({ab['rounds']} "
+                         f"rounds, min): bf16 {ab['bf16_s']:.3f} s, fp32 {ab['fp32_s']:.3f} s, "
+                         f"ratio {ab['ratio']:.2f}")
+        if ((h, w) == SIZES[0] or args.paper_large) and not args.size:
             paper_variants = ["bf16+cl3d"] if args.quick else ["fp32", "bf16+cl3d"]
             for variant in paper_variants:
                 res = bench_net("paper", variant, mv, 1, step=not args.quick, warmup=0)
@@ -215,11 +271,12 @@ def main() -> None:
                  f"{'raised (rig/malloc.py)' if kept else 'glibc defaults'}")
     notes.append(f"load average at start {load0:.2f}, end {os.getloadavg()[0]:.2f} "
                  f"(the CPU is shared: times are min over repeats)")
-    report("bench_network",
+    report(args.out,
            ["preset", "size", "variant", "forward_s", "fwd_cpu_s", "step_s", "step_cpu_s",
             "fwd/sgbm", "step/sgbm", "params"],
            rows, extra={"notes": notes, "bf16_accuracy": acc, "threads": args.threads,
                         "repeat": repeat, "native_kernels": built, "malloc_kept": kept,
+                        "cpu": cpu,
                         "time": time.strftime("%H:%M:%S")})
     for n in notes:
         print(n)

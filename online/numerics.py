@@ -16,14 +16,16 @@ So, before the first training step of a process (``online.trainer.Trainer``):
    is wrong, the dilated convolutions run on NCHW input (``_DilatedBlock.nchw``): right on
    every ISA, ~25 % slower per step on AMX, which is why it is not the default.
 2. :func:`check_bf16_step` — one bf16 step of the actual preset on a small fixed input, against
-   the same step in float32: the loss and every gradient finite, every parameter's gradient
-   within ``GRAD_TOL`` (relative L2), the disparity within ``DISP_TOL_PX``. It fails → the
-   trainer runs float32, with one log line that says why and how to force either
-   (``train.cpu_bf16: true | false | auto``).
+   the same step in float32: the loss and every gradient finite, all gradients within
+   ``GRAD_TOL`` and each within ``GRAD_TOL_PARAM`` (relative L2), the disparity within
+   ``DISP_TOL_PX``; then both steps timed: bf16 must pay (≤ ``SPEED_BAR`` × float32's CPU time;
+   on CPUs without bf16 instructions it is emulated and never does, so it is not even run).
+   It fails → the trainer runs float32, with one log line that says why and how to force
+   either (``train.cpu_bf16: true | false | auto``).
 
 Both results are cached per CPU model + flags, ISA caps, torch version, thread count and preset
 (``<cache>/numerics-<key>.json``, the native kernels' cache folder), so a machine pays the check
-(≲ 1 s) once. aarch64 runs the same checks: oneDNN (or the reference kernels) without AMX.
+(~1 s of CPU) once. aarch64 runs the same checks: oneDNN (or the reference kernels) without AMX.
 """
 
 from __future__ import annotations
@@ -54,6 +56,12 @@ log = logging.getLogger("rigd.online.numerics")
 GRAD_TOL = 0.25  # all gradients together, relative L2
 GRAD_TOL_PARAM = 1.0  # any one parameter, relative L2 (floored at 1e-3 of the largest norm)
 DISP_TOL_PX = 0.5
+# bf16 is kept only where it is right *and* pays: its step at most this share of float32's.
+# The check's small step tracks the 256×512 fine-tune step's ratio (measured here: AMX 0.65 vs
+# 0.64; capped to AVX512_CORE_BF16 1.16 vs 1.26 — that class's bf16 kernels are slower than
+# float32's on this Xeon, while an EPYC Zen 4 was reported at 0.66).
+SPEED_BAR = 0.9
+SPEED_REPEAT = 3
 CHECK_SIZE = (48, 96)  # (H, W) of the fixed input: small, so the check costs well under 2 s
 CHECK_SHIFT_PX = 4
 # The probe's convolution: the channel count and dilation of the kernel seen broken.
@@ -69,7 +77,8 @@ class Bf16Plan:
     nchw_dilated: run the dilated convolutions on NCHW input; reason: one line, why;
     worst_param / worst_rel: the parameter whose bf16 gradient was furthest from float32's
     (relative L2); disp_err_px: max |bf16 − fp32| of the disparity; seconds: the check's cost;
-    cached: read from the cache file."""
+    cached: read from the cache file; bf16_s, fp32_s: CPU seconds of the check's step in each
+    precision (min of SPEED_REPEAT, alternating)."""
 
     bf16: bool
     nchw_dilated: bool
@@ -79,6 +88,8 @@ class Bf16Plan:
     disp_err_px: float = 0.0
     seconds: float = 0.0
     cached: bool = False
+    bf16_s: float = 0.0
+    fp32_s: float = 0.0
 
 
 def cpu_model() -> str:
@@ -235,10 +246,9 @@ def check_bf16_step(preset, nchw_dilated: bool = False,
     images = check_images(size)
     loss_b, disp_b, g_b = _grads(net, images, bf16=True)
     loss_f, disp_f, g_f = _grads(net, images, bf16=False)
-    seconds = time.perf_counter() - t0
     if not (torch.isfinite(torch.tensor(loss_b)) and torch.isfinite(disp_b).all()):
         return Bf16Plan(False, nchw_dilated, f"the bf16 loss is {loss_b} (float32 {loss_f:.4g})",
-                        seconds=seconds)
+                        seconds=time.perf_counter() - t0)
     # parameters whose float32 gradient is tiny against the rest are compared by their
     # share of the whole gradient (a relative error of a near-zero gradient is noise)
     scale = max(float(g.norm()) for g in g_f.values())
@@ -258,14 +268,32 @@ def check_bf16_step(preset, nchw_dilated: bool = False,
                        torch.cat([g_f[n].flatten() for n in names]))
     disp_err = float((disp_b - disp_f).abs().max())
     ok = overall <= GRAD_TOL and worst_rel <= GRAD_TOL_PARAM and disp_err <= DISP_TOL_PX
+    bf16_s = fp32_s = 0.0
     if ok:
-        reason = (f"the bf16 step agrees with float32 (gradients off by {overall:.1%}, the "
+        agrees = (f"the bf16 step agrees with float32 (gradients off by {overall:.1%}, the "
                   f"worst, {worst}, by {worst_rel:.1%}; disparity by {disp_err:.2f} px)")
+        bf16_s, fp32_s = time_steps(net, images)
+        ok = bf16_s <= SPEED_BAR * fp32_s
+        reason = (f"{agrees} and {'pays' if ok else 'does not pay'}: step {bf16_s:.3f} s CPU "
+                  f"vs float32 {fp32_s:.3f} s ({bf16_s / fp32_s:.2f}×, bar {SPEED_BAR})")
     else:
         reason = (f"the bf16 step disagrees with float32: gradients off by {overall:.3g} (bar "
                   f"{GRAD_TOL}), {worst} by {worst_rel:.3g} (bar {GRAD_TOL_PARAM}), disparity "
                   f"by {disp_err:.3g} px (bar {DISP_TOL_PX})")
-    return Bf16Plan(ok, nchw_dilated, reason, worst, worst_rel, disp_err, seconds)
+    return Bf16Plan(ok, nchw_dilated, reason, worst, worst_rel, disp_err,
+                    time.perf_counter() - t0, bf16_s=bf16_s, fp32_s=fp32_s)
+
+
+def time_steps(net: nn.Module, images: dict[str, Tensor]) -> tuple[float, float]:
+    """CPU seconds (process time: steadier than wall time on a shared CPU) of the check's
+    forward + backward in bf16 and in float32, min of SPEED_REPEAT alternating calls."""
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(SPEED_REPEAT):
+        for bf16 in (True, False):
+            c0 = time.process_time()
+            _grads(net, images, bf16)
+            times[bf16].append(time.process_time() - c0)
+    return min(times[True]), min(times[False])
 
 
 # -- the cached plan ----------------------------------------------------------------------------

@@ -94,6 +94,7 @@ def test_the_plan_trains_right_on_this_cpu():
         assert plan.worst_rel <= numerics.GRAD_TOL_PARAM
         assert plan.disp_err_px <= numerics.DISP_TOL_PX
         assert numerics.native_bf16()
+        assert plan.bf16_s <= numerics.SPEED_BAR * plan.fp32_s
     grads = {}
     for mode in ("auto", False):
         t = _trainer(mode)
@@ -123,6 +124,18 @@ def test_a_failing_bf16_check_trains_in_float32_with_one_log_line(monkeypatch, c
     assert len(lines) == 1, [r.getMessage() for r in caplog.records]
     assert "train.cpu_bf16" in lines[0].getMessage() and "disagrees" in lines[0].getMessage()
     assert not a.bf16_plan.bf16
+
+
+def test_bf16_that_is_right_but_slower_trains_in_float32(monkeypatch):
+    """The correctness check passes, the timing says bf16 does not pay: float32."""
+    monkeypatch.setattr(numerics, "native_bf16", lambda: True)
+    monkeypatch.setattr(numerics, "time_steps", lambda net, images: (0.30, 0.31))
+    plan = numerics.cpu_bf16_plan("small")
+    if plan.worst_rel > numerics.GRAD_TOL_PARAM:  # bf16 wrong on this CPU: nothing to time
+        pytest.skip(plan.reason)
+    assert not plan.bf16 and "does not pay" in plan.reason
+    assert (plan.bf16_s, plan.fp32_s) == (0.30, 0.31)
+    assert _trainer("auto").precision == "fp32"
 
 
 def test_forced_bf16_skips_the_check_and_false_never_runs_it(monkeypatch):
