@@ -215,7 +215,7 @@ def main() -> None:
            "torch": torch.__version__}
     notes.append(f"CPU {cpu['cpu_model']}, oneDNN ISA {cpu['onednn_isa']}"
                  + (f" (capped by ONEDNN_MAX_CPU_ISA={cpu['onednn_max_cpu_isa']})"
-                    if cpu["onednn_max_cpu_isa"] else "")
+                    if cpu["onednn_max_cpu_isa"] not in ("", "DEFAULT") else "")
                  + f"; the guard trains in {cpu['guard_precision']}"
                  + (" with the dilated convs on NCHW" if plan.nchw_dilated else "")
                  + f": {plan.reason}")

@@ -68,6 +68,8 @@ CHECK_SHIFT_PX = 4
 PROBE_CHANNELS = 24
 PROBE_DILATION = 2
 
+# Part of the cache key: a change to what the check decides on makes every machine check anew.
+CHECK_VERSION = 2
 ENV_VARS = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "ONEDNN_DEFAULT_FPMATH_MODE")
 
 
@@ -128,11 +130,12 @@ def onednn_isa() -> str:
 
 
 def cache_key(preset) -> str:
-    """What the kernels oneDNN picks depend on: CPU model and flags, the ISA caps, torch and
-    its oneDNN, torch's thread count, and the preset's layers."""
+    """What the decision depends on: the check itself (CHECK_VERSION), and what the kernels
+    oneDNN picks depend on: CPU model and flags, the ISA caps, torch and its oneDNN, torch's
+    thread count, and the preset's layers."""
     from online.native import _cpu_key
 
-    parts = [_cpu_key(), torch.__version__, str(torch.backends.mkldnn.is_available()),
+    parts = [f"check {CHECK_VERSION}", _cpu_key(), torch.__version__, str(torch.backends.mkldnn.is_available()),
              str(torch.get_num_threads()), repr(preset),
              *(f"{k}={os.environ.get(k, '')}" for k in ENV_VARS)]
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
