@@ -35,6 +35,7 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -109,16 +110,23 @@ def sample_gt_batch(pool: list[RenderedScene], batch: int, crop: tuple[int, int]
 
 def validation_sets(photo_dir: str | None, n_things: int = 3,
                     n_ideal: int = 4) -> dict[str, list[RenderedScene]]:
-    """Held-out scenes: ``n_things`` (≤ 3) things scenes (seeds ≥ VAL_SEED_BASE) at 640×480
-    and their /2 and /4 copies, and ``n_ideal`` scenes of the ideal sim of seed 777 at 640×480
-    (train_default's validation scenes). Empty sets are left out."""
+    """Held-out scenes: ``n_things`` things scenes (seeds ≥ VAL_SEED_BASE) at 640×480 and
+    their /2 and /4 copies, and ``n_ideal`` scenes of the ideal sim of seed 777 at 640×480
+    (train_default's validation scenes). Empty sets are left out. Three scenes are noisy (8
+    fresh ones showed the run's progress that its three hid): ask for more with a longer
+    eval."""
     from capture.sim import SimConfig, SimRig
 
     sets: dict[str, list[RenderedScene]] = {"things640": [], "things320": [], "things160": []}
-    for i in range(min(n_things, 3)):
-        spec = SceneSpec(VAL_SEED_BASE + i, "things", 640, 480, (1, 2, 4), 560.0,
-                         d_max=[56.0, 40.0, 24.0][i], d_min=[3.0, 6.0, 1.5][i], n_surfaces=20,
-                         realism=[0.0, 0.5, 1.0][i], photo_dir=photo_dir)
+    for i in range(n_things):
+        if i < 3:  # the run's first three, fixed by hand
+            spec = SceneSpec(VAL_SEED_BASE + i, "things", 640, 480, (1, 2, 4), 560.0,
+                             d_max=[56.0, 40.0, 24.0][i], d_min=[3.0, 6.0, 1.5][i],
+                             n_surfaces=20, realism=[0.0, 0.5, 1.0][i], photo_dir=photo_dir)
+        else:  # more, drawn as the training things scenes are, at 640×480
+            drawn = draw_spec(np.random.default_rng(VAL_SEED_BASE + i), VAL_SEED_BASE + i,
+                              photo_dir, p_things=1.0)
+            spec = replace(drawn, width=640, height=480, factors=(1, 2, 4), focal_px=560.0)
         for s, key in zip(render_spec(spec), sets, strict=True):
             sets[key].append(s)
     rig = SimRig(SimConfig(width=640, height=480, focal_px=560.0, seed=777,
@@ -268,7 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--keep-every", type=int, default=1000)
     ap.add_argument("--eval-every", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--val-things", type=int, default=3, help="held-out things scenes (≤ 3)")
+    ap.add_argument("--val-things", type=int, default=3,
+                    help="held-out things scenes (3 fixed ones, then drawn ones)")
     ap.add_argument("--val-ideal", type=int, default=4, help="held-out ideal sim scenes")
     ap.add_argument("--eval-only", action="store_true",
                     help="validate the --init / --resume weights, log it, train nothing")

@@ -211,3 +211,21 @@ def test_status_summary_keeps_the_later_record_of_a_step(tmp_path):
     assert status_main([str(tmp_path), "--write", "--window", "2"]) == 0
     status = (tmp_path / "STATUS.md").read_text()
     assert status.startswith("# notes\nkeep an eye on ideal640\n\n") and status.endswith(text)
+
+
+def test_validation_sets_grow_past_the_fixed_three(monkeypatch):
+    import benchmarks.pretrain as pretrain
+
+    assert pretrain.validation_sets(None, n_things=0, n_ideal=0) == {}
+    specs = []
+
+    def fake(spec):
+        specs.append(spec)
+        return [ramp_scene(name=f"{spec.seed}/{k}") for k in spec.factors]
+
+    monkeypatch.setattr(pretrain, "render_spec", fake)
+    sets = pretrain.validation_sets(None, n_things=5, n_ideal=0)
+    assert [len(v) for v in sets.values()] == [5, 5, 5]
+    assert [s.seed for s in specs] == [pretrain.VAL_SEED_BASE + i for i in range(5)]
+    assert all((s.width, s.height, s.factors) == (640, 480, (1, 2, 4)) for s in specs)
+    assert all(s.style == "things" for s in specs)
