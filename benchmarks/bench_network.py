@@ -197,6 +197,9 @@ def main() -> None:
                     help="HxW to run (repeatable; default 256x512 and 384x1248)")
     ap.add_argument("--out", default="bench_network",
                     help="result name: benchmarks/results/<out>.json (one per CPU class)")
+    ap.add_argument("--ab-only", action="store_true",
+                    help="only SGBM and the bf16/fp32 A/B of the train and fine-tune steps (for a "
+                         "CPU class whose emulated bf16 takes minutes a step)")
     ap.add_argument("--repeat", type=int, help="timed calls per row (min taken; default 1 with "
                     "--quick, else 3): one call's time varies by ±30 %% on this shared CPU")
     args = ap.parse_args()
@@ -231,6 +234,8 @@ def main() -> None:
                  for v in ("fp32+cl3d", "bf16+cl3d")]
         runs += [(f"small, {k} step", "bf16+cl3d", "small", k) for k in list(STEP_KINDS)[2:]]
         runs.append(("small (coarse part only)", "bf16+cl3d", SMALL_COARSE, "train"))
+        if args.ab_only:
+            runs = []
         for label, variant, preset, kind in runs:
             res = bench_net(preset, variant, mv, repeat, step=True, step_kind=kind)
             rows.append([label, f"{h}x{w}", variant, res["forward"]["min_s"],
@@ -243,12 +248,12 @@ def main() -> None:
                              fg["min_s"], fg["cpu_s"], "", "", fg["min_s"] / base, "",
                              res["params"]])
         for kind in list(STEP_KINDS)[:2]:
-            ab = precision_ab(mv, kind, max(3, repeat))
+            ab = precision_ab(mv, kind, repeat if args.ab_only else max(3, repeat))
             cpu[f"{kind}_ab_{h}x{w}"] = ab
             notes.append(f"{h}x{w} {kind} step, bf16 and fp32 alternating ({ab['rounds']} "
                          f"rounds, min): bf16 {ab['bf16_s']:.3f} s, fp32 {ab['fp32_s']:.3f} s, "
                          f"ratio {ab['ratio']:.2f}")
-        if ((h, w) == SIZES[0] or args.paper_large) and not args.size:
+        if ((h, w) == SIZES[0] or args.paper_large) and not args.size and not args.ab_only:
             paper_variants = ["bf16+cl3d"] if args.quick else ["fp32", "bf16+cl3d"]
             for variant in paper_variants:
                 res = bench_net("paper", variant, mv, 1, step=not args.quick, warmup=0)
@@ -261,7 +266,8 @@ def main() -> None:
                 notes.append("paper preset: training step skipped (--quick)")
         else:
             notes.append(f"paper preset at {h}x{w} skipped (slow on CPU; --paper-large runs it)")
-    acc = bf16_accuracy(10 if args.quick else 40)
+    acc = {"fp32": float("nan"), "bf16": float("nan"), "mean_abs_diff_px": float("nan"),
+           "train_steps": 0} if args.ab_only else bf16_accuracy(10 if args.quick else 40)
     notes.append(f"bf16 accuracy (small, {acc['train_steps']} fp32 steps on 128x256 sim): EPE fp32 "
                  f"{acc['fp32']:.3f} px, bf16 {acc['bf16']:.3f} px, mean |diff| "
                  f"{acc['mean_abs_diff_px']:.3f} px")
