@@ -484,6 +484,7 @@ class FinetuneLoop:
             pass
         scenes = self.buffer.recent(self.cfg.n_eval_scenes)
         hold = self.buffer.holdout() or scenes
+        t_start = time.monotonic()
         if hold is not None:
             from online.adapt import photometric_of
 
@@ -502,7 +503,6 @@ class FinetuneLoop:
                          self.heldback_loss["before"], hold.size)
         if scenes is None or scenes.gt_disparity is None:
             return
-        t0 = time.monotonic()
         # scene by scene, so that a stop request waits for one scene's inference, never the
         # whole set's (14 s at 640×480 on a loaded 2-core machine, longer than the 10 s stop
         # bound: the process used to exit with this thread inside torch and abort)
@@ -512,7 +512,8 @@ class FinetuneLoop:
             self.eval_interrupted = self._stop.is_set()
             return
         self.eval_set = scenes
-        self.eval_time_s = time.monotonic() - t0
+        # the held-back loss and the scoring both: the end of the run repeats the two
+        self.eval_time_s = time.monotonic() - t_start
         log.info("start: EPE %.3f px, Bad-2 %.2f %% on %d fixed scene(s)",
                  self.start_metrics["epe"], self.start_metrics["bad2"], self.eval_set.size)
 

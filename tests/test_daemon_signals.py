@@ -121,3 +121,15 @@ def test_capture_command_speaks_sd_notify(tmp_path):
     assert "captured 3 scene(s)" in out
     assert {"READY", "STATUS", "STOPPING"} <= notify.keys()
     assert len(list((tmp_path / "out").iterdir())) == 3
+
+
+def test_a_natural_end_waits_for_the_end_of_run_evaluation_on_a_slow_cpu():
+    """After --steps the stop bound covers the end-of-run evaluation however slow the CPU was
+    at the start (a run whose start evaluation took 113 s was killed at a fixed 120 s, status
+    1); after a signal it stays systemd's stop timeout."""
+    from rig.app.daemon import stop_bound
+
+    assert stop_bound(False, 10.0, 5.0) == 120.0
+    assert stop_bound(False, 10.0, 113.0) >= 2 * 113.0
+    assert stop_bound(False, 300.0, 5.0) == 300.0
+    assert stop_bound(True, 10.0, 113.0) == 10.0

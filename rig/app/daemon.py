@@ -316,10 +316,13 @@ class Daemon:
     def shutdown(self) -> int:
         """Stop everything in order; returns the exit status. After a signal the whole stop
         takes at most ``stop_timeout_s`` (the end-of-run evaluation is skipped when it would
-        not fit); after a natural end (--steps, --duration) the bound is looser (120 s)."""
+        not fit); after a natural end (--steps, --duration) the bound is looser: 120 s, or
+        twice what the start evaluation took (+ 30 s) where that is more — on a slow or busy
+        CPU the end-of-run evaluation alone took longer than 120 s (measured: 113 s for the
+        start's, a fixed 120 s bound then killed a finished run with status 1)."""
         t0 = time.monotonic()
         signalled = self.stop_reason == "signal"
-        bound = self.opts.stop_timeout_s if signalled else max(self.opts.stop_timeout_s, 120.0)
+        bound = stop_bound(signalled, self.opts.stop_timeout_s, self.loop.eval_time_s)
         guard = threading.Timer(bound - 0.5, _hard_exit, args=(bound,))
         guard.daemon = True
         guard.start()
@@ -485,6 +488,15 @@ def _proxy_annotator(tcfg):
 
     cfg = ProxyConfig(max_disp=tcfg.net_preset().max_disp)
     return lambda mv: multiview_proxy(mv, cfg)
+
+
+def stop_bound(signalled: bool, stop_timeout_s: float, eval_time_s: float) -> float:
+    """Seconds the whole shutdown may take: ``stop_timeout_s`` after a signal (systemd's stop
+    timeout waits); after a natural end at least 120 s and twice the start evaluation (+ 30 s),
+    which the end of the run repeats."""
+    if signalled:
+        return stop_timeout_s
+    return max(stop_timeout_s, 120.0, 2.0 * eval_time_s + 30.0)
 
 
 def _hard_exit(bound: float) -> None:
