@@ -71,18 +71,21 @@ def crop_shape(scene: RenderedScene, crop: tuple[int, int]) -> tuple[int, int]:
 
 
 def sample_gt_batch(pool: list[RenderedScene], batch: int, crop: tuple[int, int],
-                    rng: np.random.Generator) -> dict:
+                    rng: np.random.Generator, maps=None) -> dict:
     """A trainer batch with "gt": ``batch`` random crops of scenes of one crop shape (the
     shape of a random pool scene), each randomly mirrored (left and right views swapped, all
     flipped) and flipped upside down (rows of a rectified rig stay rows).
 
     Returns {"images": {view: (B, 3, h, w) float [0, 1]}, "scales": {view: (B,)},
-    "gt": (B, 1, h, w) float32 px}."""
+    "gt": (B, 1, h, w) float32 px}; ``maps``: scene → {key: (H, W) map of the center view},
+    each cropped and flipped with the ground truth into batch[key] (B, 1, h, w) (the guided
+    stage's hint: benchmarks/pretrain_guide.py)."""
     shape = crop_shape(pool[int(rng.integers(len(pool)))], crop)
     same = [s for s in pool if crop_shape(s, crop) == shape]
     views = [v for v in ("left", "center", "right") if v in same[0].images]
     imgs: dict[str, list] = {v: [] for v in views}
     gts = []
+    more: dict[str, list] = {}
     ch, cw = shape
     for _ in range(batch):
         s = same[int(rng.integers(len(same)))]
@@ -91,13 +94,18 @@ def sample_gt_batch(pool: list[RenderedScene], batch: int, crop: tuple[int, int]
         win = (slice(y, y + ch), slice(x, x + cw))
         vs = {v: s.images[v][win] for v in views}
         g = s.gt[win]
+        ms = {k: m[win] for k, m in (maps(s) if maps else {}).items()}
         if "left" in vs and rng.random() < 0.5:
             vs = {"left": vs["right"][:, ::-1], "center": vs["center"][:, ::-1],
                   "right": vs["left"][:, ::-1]}
             g = g[:, ::-1]
+            ms = {k: m[:, ::-1] for k, m in ms.items()}
         if rng.random() < 0.5:
             vs = {v: im[::-1] for v, im in vs.items()}
             g = g[::-1]
+            ms = {k: m[::-1] for k, m in ms.items()}
+        for k, m in ms.items():
+            more.setdefault(k, []).append(torch.from_numpy(np.ascontiguousarray(m))[None])
         for v in views:
             imgs[v].append(torch.from_numpy(np.ascontiguousarray(vs[v])).permute(2, 0, 1))
         gts.append(torch.from_numpy(np.ascontiguousarray(g))[None])
@@ -105,6 +113,7 @@ def sample_gt_batch(pool: list[RenderedScene], batch: int, crop: tuple[int, int]
         "images": {v: torch.stack(t).float().div_(255.0).contiguous() for v, t in imgs.items()},
         "scales": {v: torch.ones(batch) for v in views if v != "center"},
         "gt": torch.stack(gts).float(),
+        **{k: torch.stack(t) for k, t in more.items()},
     }
 
 

@@ -27,7 +27,7 @@ import torch
 
 from online.guide import GUIDE_PROXY
 from online.proxy import multiscopic_proxy
-from online.refine import background_fill
+from online.refine import row_fill
 
 
 def fill_holes(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -42,15 +42,8 @@ def fill_holes(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
                          f"{ok.shape}")
     t = torch.from_numpy(np.ascontiguousarray(v))[None, None]
     m = torch.from_numpy(np.ascontiguousarray(ok))[None, None]
-    rows = background_fill(t, m)
-    full = torch.isfinite(rows)
-    if not bool(full.all()):  # rows with no valid pixel: fill down the columns from the rest
-        cols = background_fill(torch.where(full, rows, 0.0).transpose(-1, -2),
-                               full.transpose(-1, -2)).transpose(-1, -2)
-        rows = torch.where(full, rows, cols)
-    out = rows[0, 0].numpy().astype(np.float32)
-    out[~np.isfinite(out)] = 0.0
-    return out
+    # the guided stage's hole fill (its hole_fill switch) is this same function
+    return row_fill(t, m)[0, 0].numpy().astype(np.float32)
 
 
 def proxy_baseline(images: dict[str, np.ndarray], scales: dict[str, float],

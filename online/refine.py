@@ -71,6 +71,7 @@ class RefineStage(nn.Module):
 
     IN_CHANNELS = 11
     GUIDE_CHANNELS = 2
+    hole_fill = False  # holes from the row fill (GuideStage's switch); unguided stages: never
 
     def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
                  guided: bool = False, anchor_sigma: float = 0.0,
@@ -99,7 +100,14 @@ class RefineStage(nn.Module):
         [0, 1] (guided stages; None = no hint). Returns the refined (disp ≥ 0, log σ)."""
         if self.guided and guide is None:
             guide = disp.new_zeros(disp.shape[0], 2, *disp.shape[-2:])
-        if self.guided:
+        if self.guided and self.hole_fill:
+            # holes from the row fill, not from the net (GuideStage): the stage starts at the
+            # no-network baseline everywhere and its residual works on top of it; "moved" is 0
+            # (the hint moved nothing), and the net's disparity is not an input at all
+            valid = guide[:, 1:]
+            disp = torch.where(valid > 0.5, guide[:, :1], row_fill(guide[:, :1], valid > 0.5))
+            moved = (guide[:, :1] - disp) * valid
+        elif self.guided:
             # the hint takes the estimate's place where it is valid (soft where the pooled
             # density is), and the stage sees where and by how much it moved the estimate:
             # it then has the edges to a pixel where the proxy has them, and learns to fill
@@ -175,6 +183,19 @@ def background_fill(values: Tensor, valid: Tensor) -> Tensor:
     return torch.minimum(left, right)
 
 
+def row_fill(values: Tensor, valid: Tensor) -> Tensor:
+    """(B, 1, H, W) finite: :func:`background_fill`, then rows with no valid pixel take the
+    same fill down their column, then 0 where an image has none: the no-network baseline's
+    hole fill (``online.baseline.fill_holes`` is this on one map). No gradient."""
+    rows = background_fill(values, valid)
+    full = torch.isfinite(rows)
+    if not bool(full.all()):
+        cols = background_fill(torch.where(full, rows, 0.0).transpose(-1, -2),
+                               full.transpose(-1, -2)).transpose(-1, -2)
+        rows = torch.where(full, rows, cols)
+    return torch.where(torch.isfinite(rows), rows, torch.zeros_like(rows))
+
+
 def upsample2(disp: Tensor, log_sigma: Tensor) -> tuple[Tensor, Tensor]:
     """×2 bilinear upsampling of (B, 1, h, w) maps; disparity values are doubled (px of the
     finer level). ``align_corners=False`` keeps pixel centres where they belong at every
@@ -222,15 +243,35 @@ class GuideStage(RefineStage):
     fill of the hint + ``hole_cap_px`` (:func:`background_fill`; None = no cap). Weights
     written before the stage existed load with the stage as it was built (its head zero): the
     guided output is then the hint where it is valid and the re-anchored, capped net
-    elsewhere."""
+    elsewhere.
+
+    The switch ``hole_fill`` (issue 22, item 5) starts the holes from the row fill of the hint
+    instead (:func:`row_fill`, the no-network baseline's fill) and ignores the net's disparity:
+    the stage's residual then works on top of the baseline, and with a zero head the guided
+    output *is* the baseline (proxy + row fill). On held-out KITTI the net's own map in the
+    holes was far behind the fill (docs/RESULTS.md §0a), and a stage trained on the sim, where
+    the net is good, would learn to lean on a map that is bad on real images. The switch is a
+    persistent buffer, so weights trained with it carry it; weights written before it load
+    with it off (the stage as it was)."""
 
     def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
                  anchor_sigma: float = 6.0, hole_cap_px: float | None = 1.0):
         super().__init__(ch, dilations, log_sigma_limit, guided=True, anchor_sigma=anchor_sigma,
                          hole_cap_px=hole_cap_px)
+        self.register_buffer("hole_fill_flag", torch.zeros((), dtype=torch.bool))
+
+    @property
+    def hole_fill(self) -> bool:
+        return bool(self.hole_fill_flag)
+
+    @hole_fill.setter
+    def hole_fill(self, on: bool) -> None:
+        self.hole_fill_flag.fill_(bool(on))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         own = {prefix + k: v for k, v in self.state_dict().items()}
         if not any(k in state_dict for k in own):  # an unguided checkpoint
             state_dict.update({k: v.detach().clone() for k, v in own.items()})
+        # weights from before the switch: off, the stage as it was built
+        state_dict.setdefault(prefix + "hole_fill_flag", torch.zeros((), dtype=torch.bool))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
