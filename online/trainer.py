@@ -199,14 +199,15 @@ class Trainer:
         """On CPU, before the first bf16 step or prediction of this trainer: the numerics
         guard's plan for this CPU (cached per machine, online/numerics.py) — the dilated
         convolutions' layout workaround where its probe finds the kernel broken, and float32
-        where the bf16 step disagrees with it (``cpu_bf16: auto``)."""
+        where the bf16 step disagrees with float32's or is not faster (``cpu_bf16: auto``)."""
         if not self._precision_pending:
             return
         with self._precision_lock:
             if not self._precision_pending:
                 return
             plan = numerics.cpu_bf16_plan(self.net.preset, check=self.cfg.cpu_bf16 == "auto")
-            numerics.set_nchw_dilated(self.net, plan.nchw_dilated)
+            # the layout workaround is for the bf16 kernels only; float32's NHWC path is right
+            numerics.set_nchw_dilated(self.net, plan.nchw_dilated and plan.bf16)
             where = f"{numerics.cpu_model()}, oneDNN ISA {numerics.onednn_isa()}"
             self.bf16_plan = plan
             self._precision_pending = False
@@ -215,7 +216,7 @@ class Trainer:
             if plan in _announced:  # one line per process, not one per trainer
                 return
             _announced.append(plan)
-            if plan.nchw_dilated:
+            if plan.nchw_dilated and plan.bf16:
                 log.info("CPU bf16: the dilated convolutions run on NCHW input (oneDNN's bf16 "
                          "weight gradient of a dilated conv on NHWC input is wrong on %s)",
                          where)

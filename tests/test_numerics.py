@@ -124,6 +124,20 @@ def test_a_failing_bf16_check_trains_in_float32_with_one_log_line(monkeypatch, c
     assert len(lines) == 1, [r.getMessage() for r in caplog.records]
     assert "train.cpu_bf16" in lines[0].getMessage() and "disagrees" in lines[0].getMessage()
     assert not a.bf16_plan.bf16
+    assert not any(m.nchw for m in a.net.modules() if isinstance(m, _DilatedBlock))
+
+
+def test_the_layout_workaround_follows_the_probe_on_the_bf16_path_only(monkeypatch):
+    """A probe that finds the kernel broken sets the dilated blocks to NCHW for bf16, and
+    leaves float32's (right) NHWC path alone."""
+    monkeypatch.setattr(numerics, "dilated_nhwc_bf16_ok", lambda: False)
+    forced = _trainer(True)
+    assert forced.precision == "bf16"
+    blocks = [m for m in forced.net.modules() if isinstance(m, _DilatedBlock)]
+    dilated = [m for m in blocks if m.a.dilation[0] > 1]
+    assert dilated and all(m.nchw for m in dilated)
+    assert not any(m.nchw for m in blocks if m.a.dilation[0] == 1)
+    assert forced.step(_batch())["skipped"] == 0.0
 
 
 def test_bf16_that_is_right_but_slower_trains_in_float32(monkeypatch):
