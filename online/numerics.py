@@ -94,13 +94,20 @@ class Bf16Plan:
     fp32_s: float = 0.0
 
 
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere)."""
+def _cpuinfo(*keys: str) -> str | None:
+    """The value of the first ``/proc/cpuinfo`` line that starts with one of ``keys`` (None
+    where there is no such line or no such file)."""
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("model name", "Model", "Hardware")):
+            if line.startswith(keys):
                 return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
+    return None
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere)."""
+    return _cpuinfo("model name", "Model", "Hardware") or platform.processor() \
+        or platform.machine()
 
 
 def onednn_isa() -> str:
@@ -109,12 +116,7 @@ def onednn_isa() -> str:
     AVX2, or the machine name where oneDNN has no x86 kernels."""
     if platform.machine() not in ("x86_64", "AMD64"):
         return platform.machine()
-    flags: set[str] = set()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
+    flags = set((_cpuinfo("flags") or "").split())
     order = ["AVX2", "AVX512_CORE", "AVX512_CORE_BF16", "AVX512_CORE_AMX"]
     need = {"AVX2": {"avx2"}, "AVX512_CORE": {"avx512f", "avx512bw", "avx512vl", "avx512dq"},
             "AVX512_CORE_BF16": {"avx512_bf16"}, "AVX512_CORE_AMX": {"amx_bf16", "amx_tile"}}
@@ -363,10 +365,7 @@ def native_bf16() -> bool:
     if isa in ("AVX512_CORE_BF16", "AVX512_CORE_AMX"):
         return True
     if isa in ("aarch64", "arm64"):
-        with contextlib.suppress(OSError):
-            for line in Path("/proc/cpuinfo").read_text().splitlines():
-                if line.startswith("Features"):
-                    return "bf16" in line.split(":", 1)[1].split()
+        return "bf16" in (_cpuinfo("Features") or "").split()
     return False
 
 

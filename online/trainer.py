@@ -208,7 +208,6 @@ class Trainer:
             plan = numerics.cpu_bf16_plan(self.net.preset, check=self.cfg.cpu_bf16 == "auto")
             # the layout workaround is for the bf16 kernels only; float32's NHWC path is right
             numerics.set_nchw_dilated(self.net, plan.nchw_dilated and plan.bf16)
-            where = f"{numerics.cpu_model()}, oneDNN ISA {numerics.onednn_isa()}"
             self.bf16_plan = plan
             self._precision_pending = False
             if not plan.bf16:
@@ -216,6 +215,7 @@ class Trainer:
             if plan in _announced:  # one line per process, not one per trainer
                 return
             _announced.append(plan)
+            where = f"{numerics.cpu_model()}, oneDNN ISA {numerics.onednn_isa()}"
             if plan.nchw_dilated and plan.bf16:
                 log.info("CPU bf16: the dilated convolutions run on NCHW input (oneDNN's bf16 "
                          "weight gradient of a dilated conv on NHWC input is wrong on %s)",
