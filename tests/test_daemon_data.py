@@ -33,9 +33,13 @@ def _run_until(d: Daemon, done) -> None:
     status: list[int] = []
     t = threading.Thread(target=lambda: status.append(d.run(stop)), daemon=True)
     t.start()
-    assert wait_until(lambda: d.loop is not None and done(d) or not t.is_alive())
-    stop.set()
-    t.join(HANG_S)
+    try:
+        # the parts exist once the daemon says it runs; a failed wait must still stop it, or
+        # its training thread would go on into the next test (and its monkeypatches)
+        assert wait_until(lambda: d.running.is_set() and done(d) or not t.is_alive())
+    finally:
+        stop.set()
+        t.join(HANG_S)
     assert status == [0]
 
 

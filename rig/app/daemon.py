@@ -101,6 +101,9 @@ class Daemon:
         self.recording_stopped = ""  # why --record stopped writing (a full disk), if it did
         self.feed: DataFeed | None = None  # --data: when the next recorded scene is read
         self.torch_threads = 0
+        # set once every part is built and started (what READY=1 tells systemd): an observer
+        # may read the loop, the pipeline and the writer from then on
+        self.running = threading.Event()
         self.cpu = CpuLedger(CPU_GROUPS, pool_group="training" if opts.data_dir else "pools")
         # (time, ledger) of the last status ticks: the shares cover about one log period
         self._cpu_hist: collections.deque = collections.deque(
@@ -255,6 +258,7 @@ class Daemon:
         if self.live is not None:
             self.live.start()
         self.notifier.ready(self._status_line())
+        self.running.set()
         t0 = time.monotonic()  # --duration counts from here: fine-tuning time, not start-up
         log.info("ready: fine-tuning on %s", self._source_name())
         wd = self.notifier.watchdog_interval_s
