@@ -91,6 +91,25 @@ def real_triplets(step: int, read_eval_data: bool = False) -> list[ProxiedScene]
     return out
 
 
+def real_pairs(dirs: list[str], widths: list[int], crop: tuple[int, int]) -> list[ProxiedScene]:
+    """Unlabelled rectified pairs (``<dir>/**/left.*`` + ``right.*``, capture.datasets.load_pair)
+    at each of ``widths`` px wide (a scale augmentation: the same scene at several sizes), each
+    with its proxy (SGBM's left–right check on a pair). Pairs smaller than ``crop`` at a width
+    are left out there."""
+    from capture.datasets import load_pair, pair_folders
+
+    out = []
+    for root in dirs:
+        for folder in pair_folders(root):
+            for w in widths:
+                mv = load_pair(folder, w)
+                h = mv.images["center"].shape[0]
+                if h < crop[0] or w < crop[1]:
+                    continue
+                out.append(scene_from_multiview(mv, f"pair-{folder.parent.name}-{folder.name}-w{w}"))
+    return out
+
+
 def validate(trainer: Trainer, scenes: list[ProxiedScene]) -> dict[str, float]:
     """Mean EPE / Bad-2 of the center–right prediction over ``scenes`` (GT > 0 pixels); for a
     guided net also with the scene's proxy as the hint (``g_epe``, ``g_bad2``)."""
@@ -147,6 +166,12 @@ def main(argv=None) -> int:
                          "on the shared Middlebury triplets, which are evaluation-only "
                          "(docs/RESULTS.md §0); the held-out figures on them then mean nothing. "
                          "Off: no real triplets, --real-fraction has no effect")
+    ap.add_argument("--real-dir", action="append", default=[],
+                    help="folder of unlabelled rectified pairs (<pair>/left.png + right.png, any "
+                         "depth below; repeatable), self-supervised with their proxy; drawn "
+                         "alone in --real-fraction of the batches from --real-from on")
+    ap.add_argument("--real-width", type=int, nargs="+", default=[620],
+                    help="widths the pairs are resized to, px (each pair at each width)")
     ap.add_argument("--schedule-from", type=int, default=0,
                     help="step where the warm-up + cosine schedule starts (the --init weights' "
                          "step for a continuation run; repeat it with --resume)")
@@ -170,6 +195,10 @@ def main(argv=None) -> int:
     if args.read_eval_data:
         print("WARNING --read-eval-data: training on the evaluation-only shared Middlebury "
               "scenes; this run's held-out figures on them are contaminated", flush=True)
+    pairs = real_pairs(args.real_dir, args.real_width, (160, 320)) if args.real_dir else []
+    if args.real_dir:
+        print(f"real pairs: {len(pairs)} scene(s) from {', '.join(args.real_dir)} at widths "
+              f"{args.real_width}", flush=True)
     val_sim = sim_scenes(6, 640, 480, 560.0, seed=777, hard=False)
     # a continuation run that starts in stage 2 never draws from stage 1
     stage1 = (sim_scenes(300, 320, 240, 280.0, seed=3, hard=False) + real1
@@ -192,9 +221,10 @@ def main(argv=None) -> int:
                       + sim_scenes(200, 640, 480, 560.0, seed=11, hard=True) + real1 + real2)
             print(f"stage 2: {len(stage2)} scenes", flush=True)
         scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (160, 320))
-        if (step >= max(args.stage2_at, args.real_from) and real1
+        if (step >= max(args.stage2_at, args.real_from) and (real1 or pairs)
                 and rng.random() < args.real_fraction):
-            scenes = real1 + real2
+            # pairs and triplets never share a batch (a batch has one set of views)
+            scenes = pairs if pairs and (not real1 or rng.random() < 0.5) else real1 + real2
         lr = lr_at(step - args.schedule_from, args.steps - args.schedule_from, args.lr, args.lr_min)
         for g in trainer.optimizer.param_groups:
             g["lr"] = lr

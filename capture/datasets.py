@@ -168,6 +168,14 @@ def load_kitti(left_path: str | Path, scale: float = 1.0) -> Multiview:
         size = (int(round(w * scale)), int(round(h * scale)))
         images = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA) for k, v in images.items()}
         gt = cv2.resize(gt, size, interpolation=cv2.INTER_NEAREST) * scale
+    return _pair_multiview(images, gt, {"dataset": set_name, "scene": left_path.stem,
+                                        "scale": scale})
+
+
+def _pair_multiview(images: dict[str, np.ndarray], gt: np.ndarray | None,
+                    extra: dict) -> Multiview:
+    """A rectified two-view Multiview: ``center`` (the left camera, the reference) and
+    ``right`` one baseline to its right."""
     return Multiview(
         images=images,
         timestamps_ns=dict.fromkeys(images, 0),
@@ -176,5 +184,50 @@ def load_kitti(left_path: str | Path, scale: float = 1.0) -> Multiview:
         rectified=True,
         gt_disparity=gt,
         occlusion={},
-        extra={"dataset": set_name, "scene": left_path.stem, "scale": scale},
+        extra=extra,
     )
+
+
+#: file stems of an unlabelled rectified pair's folder (any image extension OpenCV reads)
+PAIR_STEMS = ("left", "right")
+
+
+def _pair_file(folder: Path, stem: str) -> Path | None:
+    hits = sorted(p for p in folder.glob(f"{stem}.*") if p.suffix.lower() in
+                  (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"))
+    return hits[0] if hits else None
+
+
+def pair_folders(root: str | Path) -> list[Path]:
+    """Every folder under ``root`` (recursively, sorted) that holds a rectified pair:
+    ``left.<ext>`` (the reference camera) and ``right.<ext>``."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(f"pair folder {str(root)!r} does not exist: pass a folder of "
+                        f"<pair>/left.png + right.png folders")
+    return sorted(d for d in [root, *root.rglob("*")] if d.is_dir()
+                  and all(_pair_file(d, s) is not None for s in PAIR_STEMS))
+
+
+def load_pair(folder: str | Path, width: int | None = None) -> Multiview:
+    """An unlabelled rectified stereo pair (``folder/left.*``, ``folder/right.*``) as a two-view
+    Multiview (left = ``center``, the reference), area-resized to ``width`` px wide (the
+    height keeps the aspect; disparities scale with the width). No ground truth: for
+    self-supervised training only."""
+    folder = Path(folder)
+    paths = {s: _pair_file(folder, s) for s in PAIR_STEMS}
+    if any(p is None for p in paths.values()):
+        raise DataError(f"pair folder {str(folder)!r}: expected left.<ext> and right.<ext>")
+    images = {"center": _imread_rgb(paths["left"]), "right": _imread_rgb(paths["right"])}
+    if images["center"].shape != images["right"].shape:
+        raise DataError(f"pair folder {str(folder)!r}: left {images['center'].shape[:2]} and "
+                        f"right {images['right'].shape[:2]} differ in size; a rectified pair "
+                        f"has one size")
+    h, w = images["center"].shape[:2]
+    scale = 1.0
+    if width and width != w:
+        scale = width / w
+        size = (int(width), max(8, int(round(h * scale))))
+        images = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA) for k, v in images.items()}
+    return _pair_multiview(images, None, {"dataset": "pairs", "scene": folder.name,
+                                          "scale": scale})

@@ -60,3 +60,47 @@ def test_middlebury_bad_input(tmp_path, data_dir):
         load_middlebury(data_dir / "middlebury2003" / "teddy", step=5)
     with pytest.raises(DataError, match="unknown data set"):
         load_middlebury(tmp_path)
+
+
+def _write_pair(folder, shift: int = 4, size=(96, 200)) -> None:
+    """A textured pair whose right view is the left shifted by ``shift`` px (disparity)."""
+    rng = np.random.default_rng(3)
+    left = cv2.GaussianBlur(rng.integers(0, 255, (*size, 3), dtype=np.uint8), (3, 3), 0)
+    right = np.roll(left, -shift, axis=1)
+    folder.mkdir(parents=True)
+    cv2.imwrite(str(folder / "left.png"), left)
+    cv2.imwrite(str(folder / "right.jpg"), right, [cv2.IMWRITE_JPEG_QUALITY, 98])
+
+
+def test_unlabelled_pairs_are_found_and_scaled(tmp_path):
+    from capture.datasets import load_pair, pair_folders
+    from online.adapt import ProxiedScene
+
+    _write_pair(tmp_path / "src" / "a" / "0001")
+    _write_pair(tmp_path / "src" / "b", shift=6)
+    (tmp_path / "src" / "c").mkdir()  # a folder without a pair is not one
+    (tmp_path / "src" / "c" / "left.png").write_bytes(b"")
+    found = pair_folders(tmp_path / "src")
+    assert [f.name for f in found] == ["0001", "b"]
+    mv = load_pair(found[1], width=100)  # half size: the disparity halves with the width
+    assert mv.images["center"].shape == (48, 100, 3) and mv.gt_disparity is None
+    assert mv.extra["scale"] == 0.5 and set(mv.images) == {"center", "right"}
+    # the pair's proxy (SGBM's left-right check) finds the shift, scaled with the width
+    ps = ProxiedScene.from_multiview(mv, "b")
+    inner = ps.keep[8:-8, 20:-8]
+    assert inner.mean() > 0.5
+    assert abs(float(np.median(ps.proxy[8:-8, 20:-8][inner])) - 3.0) < 0.5
+
+
+def test_unlabelled_pair_bad_input(tmp_path):
+    from capture.datasets import load_pair, pair_folders
+
+    with pytest.raises(DataError, match="does not exist"):
+        pair_folders(tmp_path / "nope")
+    _write_pair(tmp_path / "p")
+    cv2.imwrite(str(tmp_path / "p" / "right.jpg"), np.zeros((50, 50, 3), np.uint8))
+    with pytest.raises(DataError, match="differ in size"):
+        load_pair(tmp_path / "p")
+    (tmp_path / "q").mkdir()
+    with pytest.raises(DataError, match="expected left"):
+        load_pair(tmp_path / "q")
