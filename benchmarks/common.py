@@ -9,6 +9,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -30,6 +33,38 @@ def eval_data_dir() -> Path | None:
     evaluation-only: no training run reads them."""
     env = os.environ.get("RIGD_EVAL_DATA")
     return Path(env) if env and Path(env).is_dir() else None
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp")
+
+
+def thumbnail(img: np.ndarray) -> np.ndarray:
+    """A 16×64 grey float thumbnail of an image (any size, grey or colour), for telling the
+    same picture apart from another whatever its file format or resolution."""
+    g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return cv2.resize(g.astype(np.float32), (64, 16), interpolation=cv2.INTER_AREA)
+
+
+def evaluation_thumbnails() -> list[np.ndarray]:
+    """Thumbnails of every image under the evaluation data (the shared data and
+    ``$RIGD_EVAL_DATA``): what :func:`is_evaluation_image` compares a training image against."""
+    out = []
+    for root in (shared_data_dir(), eval_data_dir()):
+        if root is None:
+            continue
+        for p in sorted(root.rglob("*")):
+            if p.suffix.lower() in IMAGE_SUFFIXES and "disp" not in p.name.lower():
+                img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+                if img is not None and min(img.shape) >= 16:
+                    out.append(thumbnail(img))
+    return out
+
+
+def is_evaluation_image(img: np.ndarray, thumbs: list[np.ndarray], tol: float = 4.0) -> bool:
+    """Whether ``img`` is (a re-encoded or resized copy of) an evaluation image: its thumbnail
+    within ``tol`` grey levels (mean absolute difference) of one of ``thumbs``."""
+    t = thumbnail(img)
+    return any(float(np.abs(t - u).mean()) < tol for u in thumbs)
 
 
 def time_it(fn: Callable[[], object], repeat: int, warmup: int = 1) -> dict[str, float]:

@@ -2,8 +2,10 @@
 "The evaluation split"), and where the guided stage's own estimate stands against the row fill.
 
 Sets (each skipped when its data is absent): the shared Middlebury triplets (views one step
-apart, ``../shared/data`` or ``$RIGD_DATA``), the shared KITTI 2015 frames and the KITTI 2012
-frames of ``$RIGD_EVAL_DATA`` (two views each, half size). Methods, all center→right:
+apart, ``../shared/data`` or ``$RIGD_DATA``), the shared KITTI 2015 frames, and under
+``$RIGD_EVAL_DATA`` KITTI 2012 frames, more KITTI 2015 frames (both two views, half size) and
+Middlebury 2014 quarter-size scenes (``middlebury2014/<scene>/im0.png, im1.png, disp0GT.pfm``).
+Methods, all center→right:
 
 - ``sgbm``: OpenCV StereoSGBM, invalid pixels background-filled (what a user runs instead);
 - ``proxy_fill``: no network — the guided stage's hint (the multiscopic proxy, GUIDE_PROXY; on
@@ -67,6 +69,15 @@ def kitti_set(root: Path, set_name: str, n: int = 0, scale: float = 0.5) -> list
     return [load_kitti(f, scale) for f in (frames[:n] if n else frames)]
 
 
+def middlebury2014_set(root: Path, n: int = 0) -> list[Multiview]:
+    """The MiddEval3 quarter-size scenes of ``root/middlebury2014`` as they come (their
+    disparities, up to ~63 px, fit the small preset's 64)."""
+    from capture.datasets import load_middlebury2014, middlebury2014_scenes
+
+    scenes = middlebury2014_scenes(root)
+    return [load_middlebury2014(d) for d in (scenes[:n] if n else scenes)]
+
+
 def heldout_sets(quick: bool = False) -> list[tuple[str, list[Multiview]]]:
     """(name, scenes) of every held-out set whose data is here; ``quick``: two scenes each."""
     n = 2 if quick else 0
@@ -78,6 +89,8 @@ def heldout_sets(quick: bool = False) -> list[tuple[str, list[Multiview]]]:
     extra = eval_data_dir()
     if extra is not None:
         out.append(("KITTI 2012 (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2012", n)))
+        out.append(("KITTI 2015 more (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2015", n)))
+        out.append(("Middlebury 2014 (RIGD_EVAL_DATA, quarter size)", middlebury2014_set(extra, n)))
     return [(name, scenes) for name, scenes in out if scenes]
 
 

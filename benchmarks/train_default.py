@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.common import shared_data_dir
+from benchmarks.common import evaluation_thumbnails, is_evaluation_image, shared_data_dir
 from online.adapt import ProxiedScene, sample_batch
 from online.checkpoint import load_checkpoint, save_checkpoint
 from online.guide import GUIDE_PROXY, map_guides
@@ -98,9 +98,15 @@ def real_pairs(dirs: list[str], widths: list[int], crop: tuple[int, int]) -> lis
     are left out there."""
     from capture.datasets import load_pair, pair_folders
 
+    thumbs = evaluation_thumbnails()
     out = []
     for root in dirs:
         for folder in pair_folders(root):
+            full = load_pair(folder)
+            if any(is_evaluation_image(full.images[v], thumbs) for v in full.images):
+                # a copy of a held-out image (another repository's sample of the same frame)
+                print(f"left out {folder}: an evaluation image", flush=True)
+                continue
             for w in widths:
                 mv = load_pair(folder, w)
                 h = mv.images["center"].shape[0]

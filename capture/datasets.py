@@ -163,13 +163,21 @@ def load_kitti(left_path: str | Path, scale: float = 1.0) -> Multiview:
         raise DataError(f"KITTI ground truth for {str(left_path)!r} is missing or unreadable")
     gt = raw.astype(np.float32) / 256.0
     images = {"center": _imread_rgb(left_path), "right": _imread_rgb(root / right_dir / left_path.name)}
-    if scale != 1.0:
-        h, w = gt.shape
-        size = (int(round(w * scale)), int(round(h * scale)))
-        images = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA) for k, v in images.items()}
-        gt = cv2.resize(gt, size, interpolation=cv2.INTER_NEAREST) * scale
+    images, gt = _resized(images, gt, scale)
     return _pair_multiview(images, gt, {"dataset": set_name, "scene": left_path.stem,
                                         "scale": scale})
+
+
+def _resized(images: dict[str, np.ndarray], gt: np.ndarray,
+             scale: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Views area-resized by ``scale``, ground truth nearest-neighbour (unknown stays unknown)
+    and multiplied by it (disparities scale with the width)."""
+    if scale == 1.0:
+        return images, gt
+    h, w = gt.shape
+    size = (int(round(w * scale)), int(round(h * scale)))
+    images = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA) for k, v in images.items()}
+    return images, cv2.resize(gt, size, interpolation=cv2.INTER_NEAREST) * scale
 
 
 def _pair_multiview(images: dict[str, np.ndarray], gt: np.ndarray | None,
@@ -231,3 +239,45 @@ def load_pair(folder: str | Path, width: int | None = None) -> Multiview:
         images = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA) for k, v in images.items()}
     return _pair_multiview(images, None, {"dataset": "pairs", "scene": folder.name,
                                           "scale": scale})
+
+
+def read_pfm(path: str | Path) -> np.ndarray:
+    """A one-channel PFM image (``Pf``) as float32 (H, W), top row first; inf stays inf.
+
+    Parsed here, not with OpenCV: its reader divides by the header's scale, which some
+    published copies set to 1/255 (values would come out 255× too large)."""
+    path = Path(path)
+    with path.open("rb") as f:
+        kind = f.readline().strip()
+        dims = f.readline().split()
+        scale = float(f.readline())
+        if kind != b"Pf" or len(dims) != 2:
+            raise DataError(f"{str(path)!r}: expected a one-channel PFM ('Pf'), found {kind!r}")
+        w, h = int(dims[0]), int(dims[1])
+        raw = f.read(4 * w * h)
+        data = np.frombuffer(raw[:len(raw) // 4 * 4], "<f4" if scale < 0 else ">f4")
+    if data.size != w * h:
+        raise DataError(f"{str(path)!r}: truncated PFM ({data.size} of {w * h} values)")
+    return np.ascontiguousarray(data.reshape(h, w)[::-1]).astype(np.float32)
+
+
+def middlebury2014_scenes(data_root: str | Path) -> list[Path]:
+    """Scene folders of ``<root>/middlebury2014/`` (MiddEval3 layout: im0, im1, disp0GT.pfm)."""
+    d = Path(data_root) / "middlebury2014"
+    if not d.is_dir():
+        return []
+    return sorted(p for p in d.iterdir() if (p / "im0.png").is_file()
+                  and (p / "im1.png").is_file() and (p / "disp0GT.pfm").is_file())
+
+
+def load_middlebury2014(scene_dir: str | Path, scale: float = 1.0) -> Multiview:
+    """A Middlebury 2014 / MiddEval3 scene (``im0.png`` left = ``center``, ``im1.png`` right,
+    ground truth ``disp0GT.pfm`` of the left view, inf = unknown → 0) as a two-view Multiview,
+    resized by ``scale`` as :func:`load_kitti`."""
+    d = Path(scene_dir)
+    gt = read_pfm(d / "disp0GT.pfm")
+    gt[~np.isfinite(gt)] = 0.0
+    images = {"center": _imread_rgb(d / "im0.png"), "right": _imread_rgb(d / "im1.png")}
+    images, gt = _resized(images, gt, scale)
+    return _pair_multiview(images, gt, {"dataset": "middlebury2014", "scene": d.name,
+                                        "scale": scale})

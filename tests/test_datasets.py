@@ -104,3 +104,43 @@ def test_unlabelled_pair_bad_input(tmp_path):
     (tmp_path / "q").mkdir()
     with pytest.raises(DataError, match="expected left"):
         load_pair(tmp_path / "q")
+
+
+def _write_pfm(path, img: np.ndarray, scale: float) -> None:
+    h, w = img.shape
+    order = "<f4" if scale < 0 else ">f4"
+    path.write_bytes(f"Pf\n{w} {h}\n{scale}\n".encode() + img[::-1].astype(order).tobytes())
+
+
+@pytest.mark.parametrize("scale", [-1.0, 1.0, -0.003922])
+def test_pfm_reads_values_top_row_first_whatever_the_header_scale(tmp_path, scale):
+    from capture.datasets import read_pfm
+
+    img = np.arange(12, dtype=np.float32).reshape(3, 4) * 1.5
+    img[0, 0] = np.inf
+    _write_pfm(tmp_path / "d.pfm", img, scale)
+    got = read_pfm(tmp_path / "d.pfm")
+    assert got.dtype == np.float32 and got.shape == (3, 4)
+    assert np.isinf(got[0, 0]) and np.array_equal(got[1:], img[1:])
+    (tmp_path / "bad.pfm").write_bytes(b"PF\n4 3\n-1\n" + bytes(10))
+    with pytest.raises(DataError, match="one-channel PFM"):
+        read_pfm(tmp_path / "bad.pfm")
+    (tmp_path / "short.pfm").write_bytes(b"Pf\n4 3\n-1\n" + bytes(10))
+    with pytest.raises(DataError, match="truncated"):
+        read_pfm(tmp_path / "short.pfm")
+
+
+def test_middlebury2014_ground_truth_warps_the_right_view():
+    from benchmarks.common import eval_data_dir
+    from capture.datasets import load_middlebury2014, middlebury2014_scenes
+
+    root = eval_data_dir()
+    scenes = middlebury2014_scenes(root) if root is not None else []
+    if not scenes:
+        pytest.skip("no Middlebury 2014 scene under $RIGD_EVAL_DATA/middlebury2014")
+    for scale in (1.0, 0.5):
+        mv = load_middlebury2014(scenes[0], scale)
+        mv.occlusion = {"right": np.zeros(mv.size, bool)}
+        # the ground truth maps the left view onto the right one; 2 px off it does not
+        assert warp_error(mv, "right") < 0.6 * warp_error(mv, "right", offset=2.0)
+        assert (mv.gt_disparity > 0).mean() > 0.9

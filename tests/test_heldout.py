@@ -64,6 +64,26 @@ def test_kitti2012_layout_loads_as_a_two_view_set(tmp_path):
         load_kitti(d / "disp_occ" / "000000_10.png")
 
 
+def test_training_pairs_leave_out_copies_of_evaluation_images(tmp_path, monkeypatch):
+    # a repository's sample pair can be a held-out frame under another name, re-encoded or
+    # resized: train_default's pairs leave it out, by picture, not by file bytes
+    d = _fake_kitti2012(tmp_path / "eval", h=96, w=200)
+    monkeypatch.setenv("RIGD_EVAL_DATA", str(tmp_path / "eval"))
+    left = cv2.imread(str(d / "colored_0" / "000000_10.png"))
+    right = cv2.imread(str(d / "colored_1" / "000000_10.png"))
+    copy, other = tmp_path / "pairs" / "copy", tmp_path / "pairs" / "other"
+    for folder in (copy, other):
+        folder.mkdir(parents=True)
+    cv2.imwrite(str(copy / "left.jpg"), cv2.resize(left, (400, 192)), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    cv2.imwrite(str(copy / "right.jpg"), cv2.resize(right, (400, 192)))
+    rng = np.random.default_rng(5)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (192, 400, 3), np.uint8), (5, 5), 0)
+    cv2.imwrite(str(other / "left.png"), img)
+    cv2.imwrite(str(other / "right.png"), np.roll(img, -4, axis=1))
+    scenes = train_default.real_pairs([str(tmp_path / "pairs")], [400], (160, 320))
+    assert [s.name for s in scenes] == ["pair-pairs-other-w400"]
+
+
 @pytest.mark.skipif(eval_data_dir() is None, reason="no $RIGD_EVAL_DATA")
 def test_the_brought_in_kitti2012_frames_have_real_ground_truth():
     frames = kitti_frames(eval_data_dir(), "kitti2012")
