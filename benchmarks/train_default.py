@@ -48,11 +48,18 @@ def scene_from_multiview(mv, name: str, max_disp: int = 64) -> ProxiedScene:
     return s
 
 
+#: the wide-range sim of ``--sim-wide``: a longer baseline and a nearer background, so that
+#: disparities span 10–62 px at 640 px wide (the default sim's stop at ~36 px, and a net
+#: trained on it alone never outputs more than ~32: Middlebury 2014 and KITTI's near road
+#: came out 10–30 px short)
+WIDE_SIM = {"baseline_m": 0.06, "max_depth_m": 3.0}
+
+
 def sim_scenes(n: int, width: int, height: int, focal: float, seed: int,
-               hard: bool) -> list[ProxiedScene]:
+               hard: bool, **sim_kw) -> list[ProxiedScene]:
     from capture.sim import SimConfig, SimRig
 
-    kw = dict(width=width, height=height, focal_px=focal, seed=seed, relayout_every=1)
+    kw = dict(width=width, height=height, focal_px=focal, seed=seed, relayout_every=1, **sim_kw)
     if hard:
         try:
             cfg = SimConfig(**kw, realism=1.0)
@@ -172,6 +179,8 @@ def main(argv=None) -> int:
                          "on the shared Middlebury triplets, which are evaluation-only "
                          "(docs/RESULTS.md §0); the held-out figures on them then mean nothing. "
                          "Off: no real triplets, --real-fraction has no effect")
+    ap.add_argument("--sim-wide", type=int, default=0,
+                    help="stage-2 scenes of the wide-range sim (WIDE_SIM: disparities to ~62 px)")
     ap.add_argument("--real-dir", action="append", default=[],
                     help="folder of unlabelled rectified pairs (<pair>/left.png + right.png, any "
                          "depth below; repeatable), self-supervised with their proxy; drawn "
@@ -224,7 +233,9 @@ def main(argv=None) -> int:
             break
         if step >= args.stage2_at and stage2 is None:
             stage2 = (sim_scenes(200, 640, 480, 560.0, seed=1, hard=False)
-                      + sim_scenes(200, 640, 480, 560.0, seed=11, hard=True) + real1 + real2)
+                      + sim_scenes(200, 640, 480, 560.0, seed=11, hard=True)
+                      + sim_scenes(args.sim_wide, 640, 480, 560.0, seed=21, hard=False, **WIDE_SIM)
+                      + real1 + real2)
             print(f"stage 2: {len(stage2)} scenes", flush=True)
         scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (160, 320))
         if (step >= max(args.stage2_at, args.real_from) and (real1 or pairs)
