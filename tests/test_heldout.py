@@ -151,3 +151,12 @@ def test_finetune_refuses_a_holdout_period_below_two(tmp_path, capsys):
                  "--holdout-every", "1"]) == 2
     err = capsys.readouterr().err
     assert "--holdout-every" in err and "at least 2" in err and "Traceback" not in err
+
+
+def test_the_wide_range_sim_teaches_the_top_of_the_disparity_range():
+    # the default sim's disparities stop near 36 px at 640 wide: a net trained on it alone
+    # never answered more than ~32 on real scenes that go to 63 (Middlebury 2014)
+    wide = train_default.sim_scenes(1, 640, 480, 560.0, seed=21, hard=False, **train_default.WIDE_SIM)
+    base = train_default.sim_scenes(1, 640, 480, 560.0, seed=21, hard=False)
+    top = [float(np.percentile(s.extra["gt"][s.extra["gt"] > 0], 99)) for s in (wide[0], base[0])]
+    assert 45.0 < top[0] < 64.0 and top[1] < 40.0, top
