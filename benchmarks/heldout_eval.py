@@ -69,28 +69,39 @@ def kitti_set(root: Path, set_name: str, n: int = 0, scale: float = 0.5) -> list
     return [load_kitti(f, scale) for f in (frames[:n] if n else frames)]
 
 
-def middlebury2014_set(root: Path, n: int = 0) -> list[Multiview]:
-    """The MiddEval3 quarter-size scenes of ``root/middlebury2014`` as they come (their
-    disparities, up to ~63 px, fit the small preset's 64)."""
+def middlebury2014_set(root: Path, n: int = 0, scale: float = 1.0) -> list[Multiview]:
+    """The MiddEval3 quarter-size scenes of ``root/middlebury2014`` at ``scale`` of that size
+    (at 1, their disparities, up to ~63 px, fit the small preset's 64)."""
     from capture.datasets import load_middlebury2014, middlebury2014_scenes
 
     scenes = middlebury2014_scenes(root)
-    return [load_middlebury2014(d) for d in (scenes[:n] if n else scenes)]
+    return [load_middlebury2014(d, scale) for d in (scenes[:n] if n else scenes)]
 
 
-def heldout_sets(quick: bool = False) -> list[tuple[str, list[Multiview]]]:
-    """(name, scenes) of every held-out set whose data is here; ``quick``: two scenes each."""
+def _size(scale: float) -> str:
+    return {1.0: "full", 0.5: "half", 0.25: "quarter", 0.125: "eighth"}.get(scale, f"{scale:g}×")
+
+
+def heldout_sets(quick: bool = False, scale: float = 1.0) -> list[tuple[str, list[Multiview]]]:
+    """(name, scenes) of every held-out set whose data is here; ``quick``: two scenes each;
+    ``scale``: the two-view sets at that fraction of their usual size (KITTI half, Middlebury
+    2014 quarter), the Middlebury triplets then left out (they have one size)."""
     n = 2 if quick else 0
+    k, m = 0.5 * scale, 0.25 * scale
     out = []
     shared = shared_data_dir()
     if shared is not None:
-        out.append(("Middlebury triplets (shared)", middlebury_set(shared, n)))
-        out.append(("KITTI 2015 (shared, half size)", kitti_set(shared, "kitti2015", n)))
+        if scale == 1.0:
+            out.append(("Middlebury triplets (shared)", middlebury_set(shared, n)))
+        out.append((f"KITTI 2015 (shared, {_size(k)} size)", kitti_set(shared, "kitti2015", n, k)))
     extra = eval_data_dir()
     if extra is not None:
-        out.append(("KITTI 2012 (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2012", n)))
-        out.append(("KITTI 2015 more (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2015", n)))
-        out.append(("Middlebury 2014 (RIGD_EVAL_DATA, quarter size)", middlebury2014_set(extra, n)))
+        out.append((f"KITTI 2012 (RIGD_EVAL_DATA, {_size(k)} size)",
+                    kitti_set(extra, "kitti2012", n, k)))
+        out.append((f"KITTI 2015 more (RIGD_EVAL_DATA, {_size(k)} size)",
+                    kitti_set(extra, "kitti2015", n, k)))
+        out.append((f"Middlebury 2014 (RIGD_EVAL_DATA, {_size(m)} size)",
+                    middlebury2014_set(extra, n, scale)))
     return [(name, scenes) for name, scenes in out if scenes]
 
 
@@ -238,6 +249,9 @@ def main(argv=None) -> int:
                     help="the weights of the 'default' rows (default: the shipped ones)")
     ap.add_argument("--quick", action="store_true", help="two scenes per set")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--scale", type=float, default=1.0,
+                    help="the two-view sets at this fraction of their usual size (KITTI half, "
+                         "Middlebury 2014 quarter): how the net holds at other widths")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "heldout.json"))
     args = ap.parse_args(argv)
     keep_freed_memory()
@@ -246,7 +260,7 @@ def main(argv=None) -> int:
     for c in args.checkpoint:
         label = Path(c).stem
         weights[label if label not in weights else f"{label}_{len(weights)}"] = Path(c)
-    sets = heldout_sets(args.quick)
+    sets = heldout_sets(args.quick, args.scale)
     if not sets:
         raise SystemExit("no held-out set found: expected ../shared/data (or $RIGD_DATA) and/or "
                          "$RIGD_EVAL_DATA; see docs/RESULTS.md §0")
