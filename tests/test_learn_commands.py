@@ -166,9 +166,10 @@ def test_infer_with_the_shipped_weights_is_guided_and_beats_its_unguided_self(tm
 
 
 def test_infer_min_width_upsamples_a_small_camera_to_the_weights_scale(tmp_path):
-    """The shipped weights were trained on 640-px-wide scenes; on a 160×120 image set they fail
-    (the cost volume and feature pools are sized for the training scale). ``--min-width 640``
-    runs the net on the views upsampled ×4 and brings the maps back at 160×120."""
+    """``--min-width 640`` runs the net on the views upsampled ×4 and brings the maps back at
+    160×120. The shipped weights trained on scenes 320–820 px wide: at 160 px they no longer
+    fail outright (the weights before 2026-12-20, trained at 640 alone, were over 4× worse)
+    but the training scale still does better."""
     mv = sim.SimRig(sim.SimConfig(width=160, height=120, focal_px=140.0, seed=9001,
                                   supersample=1)).render()
     paths = {}
@@ -184,4 +185,4 @@ def test_infer_min_width_upsamples_a_small_camera_to_the_weights_scale(tmp_path)
         d = np.load(out / "disparity.npy")
         assert d.shape == (120, 160)
         epe[label] = disparity_metrics(d, gt)["epe"]
-    assert epe["upsampled"] < 0.6 and epe["upsampled"] < 0.25 * epe["as given"], epe
+    assert epe["upsampled"] < 0.6 and epe["upsampled"] < 0.7 * epe["as given"], epe

@@ -272,4 +272,6 @@ def test_a_guided_live_view_hints_the_shown_pair_from_every_view_and_is_closer_t
             view.show(SimRig(SimConfig(width=320, height=240, focal_px=280.0, seed=seed)).capture())
     assert seen == [({"center", "right"}, None)] * 2 + [({"center", "right"}, {"right"})] * 2
     assert len(got[True]) == len(got[False]) == 2
-    assert np.mean(got[True]) < 0.8 * np.mean(got[False]), got
+    # (0.28 against 0.30 px with the 2026-12-20 weights, which trained at 320 px wide too; the
+    # earlier weights failed unguided at this size and the margin was wider)
+    assert np.mean(got[True]) < np.mean(got[False]), got
