@@ -12,6 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from capture.datasets import IMAGE_SUFFIXES
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -33,9 +35,6 @@ def eval_data_dir() -> Path | None:
     evaluation-only: no training run reads them."""
     env = os.environ.get("RIGD_EVAL_DATA")
     return Path(env) if env and Path(env).is_dir() else None
-
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp")
 
 
 def thumbnail(img: np.ndarray) -> np.ndarray:

@@ -103,19 +103,19 @@ def real_pairs(dirs: list[str], widths: list[int], crop: tuple[int, int]) -> lis
     at each of ``widths`` px wide (a scale augmentation: the same scene at several sizes), each
     with its proxy (SGBM's left–right check on a pair). Pairs smaller than ``crop`` at a width
     are left out there."""
-    from capture.datasets import load_pair, pair_folders
+    from capture.datasets import load_pair, pair_at_width, pair_folders
 
     thumbs = evaluation_thumbnails()
     out = []
     for root in dirs:
         for folder in pair_folders(root):
-            full = load_pair(folder)
+            full = load_pair(folder)  # read once: the check and every width use it
             if any(is_evaluation_image(full.images[v], thumbs) for v in full.images):
                 # a copy of a held-out image (another repository's sample of the same frame)
                 print(f"left out {folder}: an evaluation image", flush=True)
                 continue
             for w in widths:
-                mv = load_pair(folder, w)
+                mv = pair_at_width(full, w)
                 h = mv.images["center"].shape[0]
                 if h < crop[0] or w < crop[1]:
                     continue

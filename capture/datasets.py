@@ -196,13 +196,14 @@ def _pair_multiview(images: dict[str, np.ndarray], gt: np.ndarray | None,
     )
 
 
-#: file stems of an unlabelled rectified pair's folder (any image extension OpenCV reads)
+#: file stems of an unlabelled rectified pair's folder
 PAIR_STEMS = ("left", "right")
+#: image files the loaders here (and the evaluation-image check of benchmarks.common) read
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 
 
 def _pair_file(folder: Path, stem: str) -> Path | None:
-    hits = sorted(p for p in folder.glob(f"{stem}.*") if p.suffix.lower() in
-                  (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"))
+    hits = sorted(p for p in folder.glob(f"{stem}.*") if p.suffix.lower() in IMAGE_SUFFIXES)
     return hits[0] if hits else None
 
 
@@ -231,14 +232,21 @@ def load_pair(folder: str | Path, width: int | None = None) -> Multiview:
         raise DataError(f"pair folder {str(folder)!r}: left {images['center'].shape[:2]} and "
                         f"right {images['right'].shape[:2]} differ in size; a rectified pair "
                         f"has one size")
-    h, w = images["center"].shape[:2]
-    scale = 1.0
-    if width and width != w:
-        scale = width / w
-        size = (int(width), max(8, int(round(h * scale))))
-        images = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA) for k, v in images.items()}
-    return _pair_multiview(images, None, {"dataset": "pairs", "scene": folder.name,
-                                          "scale": scale})
+    mv = _pair_multiview(images, None, {"dataset": "pairs", "scene": folder.name, "scale": 1.0})
+    return pair_at_width(mv, width) if width else mv
+
+
+def pair_at_width(mv: Multiview, width: int) -> Multiview:
+    """A :func:`load_pair` pair area-resized to ``width`` px wide (the height keeps the aspect;
+    disparities scale with the width), from the images in memory: one file read serves every
+    width a caller wants."""
+    h, w = mv.images["center"].shape[:2]
+    if width == w:
+        return mv
+    scale = width / w
+    size = (int(width), max(8, int(round(h * scale))))
+    images = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA) for k, v in mv.images.items()}
+    return _pair_multiview(images, None, {**mv.extra, "scale": mv.extra["scale"] * scale})
 
 
 def read_pfm(path: str | Path) -> np.ndarray:

@@ -73,7 +73,7 @@ def _write_pair(folder, shift: int = 4, size=(96, 200)) -> None:
 
 
 def test_unlabelled_pairs_are_found_and_scaled(tmp_path):
-    from capture.datasets import load_pair, pair_folders
+    from capture.datasets import load_pair, pair_at_width, pair_folders
     from online.adapt import ProxiedScene
 
     _write_pair(tmp_path / "src" / "a" / "0001")
@@ -85,6 +85,10 @@ def test_unlabelled_pairs_are_found_and_scaled(tmp_path):
     mv = load_pair(found[1], width=100)  # half size: the disparity halves with the width
     assert mv.images["center"].shape == (48, 100, 3) and mv.gt_disparity is None
     assert mv.extra["scale"] == 0.5 and set(mv.images) == {"center", "right"}
+    # from the images in memory (one read for every width): the same pair
+    again = pair_at_width(load_pair(found[1]), 100)
+    assert again.extra == mv.extra
+    assert all(np.array_equal(again.images[v], mv.images[v]) for v in mv.images)
     # the pair's proxy (SGBM's left-right check) finds the shift, scaled with the width
     ps = ProxiedScene.from_multiview(mv, "b")
     inner = ps.keep[8:-8, 20:-8]
