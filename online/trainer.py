@@ -207,7 +207,8 @@ class Trainer:
                 return
             plan = numerics.cpu_bf16_plan(self.net.preset, check=self.cfg.cpu_bf16 == "auto")
             # the layout workaround is for the bf16 kernels only; float32's NHWC path is right
-            numerics.set_nchw_dilated(self.net, plan.nchw_dilated and plan.bf16)
+            nchw = plan.nchw_dilated and plan.bf16
+            numerics.set_nchw_dilated(self.net, nchw)
             self.bf16_plan = plan
             self._precision_pending = False
             if not plan.bf16:
@@ -216,7 +217,7 @@ class Trainer:
                 return
             _announced.append(plan)
             where = f"{numerics.cpu_model()}, oneDNN ISA {numerics.onednn_isa()}"
-            if plan.nchw_dilated and plan.bf16:
+            if nchw:
                 log.info("CPU bf16: the dilated convolutions run on NCHW input (oneDNN's bf16 "
                          "weight gradient of a dilated conv on NHWC input is wrong on %s)",
                          where)
