@@ -16,11 +16,11 @@ The issue's bar: the unguided Bad-2 falls by ≥ 30 %, the guided Bad-2 does not
         [--steps 200] [--checkpoint C] [--holdout-every 4] [--out docs/results/adapt_heldout.json]
 
 Sets: ``middlebury`` (the nine shared triplets; 9 scenes with --holdout-every 4: two held back),
-``kitti2015`` (the shared frames), ``kitti2012`` ($RIGD_EVAL_DATA) — the KITTI sets have three
-frames, too few to hold one back (fewer than 2·K), so their guard scores the training scenes
-themselves. 0.1–0.8 steps/s on one core of the development machine (Middlebury: 34 min for
-200 steps on the shared machine; KITTI 2012 at half size: 4 min): run it in the background
-(nohup).
+``kitti2015`` (the shared frames), and under $RIGD_EVAL_DATA ``kitti2012``, ``kitti2015more``
+(its KITTI 2015 frames) and ``middlebury2014`` (its MiddEval3 scenes) — sets of fewer than 2·K
+scenes are too few to hold one back, so their guard scores the training scenes themselves.
+0.1–0.8 steps/s on one core of the development machine (Middlebury: 34 min for 200 steps on the
+shared machine; KITTI 2012 at half size: 4 min): run it in the background (nohup).
 """
 
 from __future__ import annotations
@@ -33,12 +33,15 @@ from pathlib import Path
 
 from benchmarks.common import eval_data_dir, shared_data_dir
 from benchmarks.depth_results import middlebury_set
-from benchmarks.heldout_eval import evaluate_set, kitti_set, table_all
+from benchmarks.heldout_eval import evaluate_set, kitti_set, middlebury2014_set, table_all
 from capture.multiview import Multiview
 from online.checkpoint import DEFAULT_WEIGHTS
 from rig.errors import DataError
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+SETS = ("middlebury", "kitti2015", "kitti2012", "kitti2015more", "middlebury2014")
 
 
 def load_set(key: str) -> tuple[str, list[Multiview]]:
@@ -50,7 +53,12 @@ def load_set(key: str) -> tuple[str, list[Multiview]]:
         return "KITTI 2015 (shared, half size)", kitti_set(shared, "kitti2015")
     if key == "kitti2012" and extra is not None:
         return "KITTI 2012 (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2012")
-    where = "$RIGD_EVAL_DATA" if key == "kitti2012" else "../shared/data or $RIGD_DATA"
+    if key == "kitti2015more" and extra is not None:
+        return "KITTI 2015 more (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2015")
+    if key == "middlebury2014" and extra is not None:
+        return "Middlebury 2014 (RIGD_EVAL_DATA, quarter size)", middlebury2014_set(extra)
+    where = ("../shared/data or $RIGD_DATA" if key in ("middlebury", "kitti2015")
+             else "$RIGD_EVAL_DATA")
     raise DataError(f"--set {key}: its data is not here; expected it under {where}")
 
 
@@ -97,7 +105,7 @@ def criteria(res: dict) -> list[str]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--set", choices=("middlebury", "kitti2015", "kitti2012"), default="middlebury")
+    ap.add_argument("--set", choices=SETS, default="middlebury")
     ap.add_argument("--work", required=True, help="a new folder outside the repository")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--checkpoint", default=str(DEFAULT_WEIGHTS), help="the start weights")

@@ -339,6 +339,7 @@ class FinetuneLoop:
         self.start_step = trainer.step_count
         self._start_state = copy.deepcopy(self._good_state)
         self.heldback: list[dict] | None = None  # the held-back scenes, one trainer batch each
+        self._heldback_seqs: list[int] = []  # and their capture sequence numbers
         self.eval_interrupted = False  # a stop came before the start evaluation finished
         self.heldback_loss: dict[str, float] = {}
         self.rolled_back_at_end = False
@@ -497,7 +498,7 @@ class FinetuneLoop:
                 with self._lock:
                     losses.append(photometric_of(self.trainer, [b]))
             if len(losses) == len(per_scene):
-                self.heldback = per_scene
+                self.heldback, self._heldback_seqs = per_scene, hold.seqs.tolist()
                 self.heldback_loss["before"] = float(np.mean(losses))
                 log.info("held-back photometric loss at start: %.4f on %d scene(s)",
                          self.heldback_loss["before"], hold.size)
@@ -537,6 +538,7 @@ class FinetuneLoop:
         if self.heldback is not None and "before" in self.heldback_loss and self.stats.steps_run:
             from online.adapt import photometric_of
 
+            self._heldback_of_the_end()
             with self._lock:
                 after = photometric_of(self.trainer, self.heldback)
             self.heldback_loss["after"] = after
@@ -552,6 +554,28 @@ class FinetuneLoop:
         if self.eval_set is not None and self.start_metrics is not None:
             self.end_metrics = self.evaluate(self.eval_set)
         return self.summary()
+
+    def _heldback_of_the_end(self) -> None:
+        """Score the start weights again on every held-back scene the buffer holds now, when
+        it holds others than at the start: the start's score is of the scenes stored when
+        the first step was due (the Middlebury triplets' `--data` run: one, where its folder
+        holds back two, the other's labels still being computed), and before/after must be
+        of the same scenes. Needs the reference trainer (the daemon's loops have one)."""
+        from online.adapt import photometric_of
+
+        hold = self.buffer.holdout()
+        if hold is None or self._reference is None:
+            return
+        if sorted(hold.seqs.tolist()) == sorted(self._heldback_seqs):
+            return
+        per_scene = [to_tensors(hold.select([i]), self.device) for i in range(hold.size)]
+        self._reference.load_state_dict(copy.deepcopy(self._start_state))
+        before = float(np.mean([photometric_of(self._reference, [b]) for b in per_scene]))
+        log.info("held-back photometric loss of the start weights on the %d held-back scene(s) "
+                 "of the end: %.4f (at the start, on %d: %.4f)", len(per_scene), before,
+                 len(self.heldback), self.heldback_loss["before"])
+        self.heldback, self.heldback_loss["before"] = per_scene, before
+        self._heldback_seqs = hold.seqs.tolist()
 
     def summary(self) -> dict[str, object]:
         st = self.stats
@@ -569,6 +593,7 @@ class FinetuneLoop:
             "last_loss": st.last_loss,
             "live": [list(r) for r in list(st.live_history)],  # the live view appends meanwhile
             "heldback_loss": dict(self.heldback_loss),
+            "heldback_scenes": len(self.heldback) if self.heldback is not None else 0,
             "eval_interrupted": self.eval_interrupted,
             "rolled_back_at_end": self.rolled_back_at_end,
             # the end-of-run guard's verdict: the start weights kept (latest.pt holds them),

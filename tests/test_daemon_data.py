@@ -164,6 +164,57 @@ def test_parser_requires_live_or_data():
         p.parse_args(["finetune", "--live", "--steps", "3", "--duration", "4"])
 
 
+def test_before_and_after_score_the_same_held_back_scenes_when_labels_come_late(
+        tmp_path, monkeypatch, caplog):
+    """A folder's second held-back scene labelled only after the first step: the start's
+    held-back score saw one scene; the end scores the start weights again on both, so that
+    before and after are of the same scenes (they were of one and two)."""
+    import rig.app.daemon as daemon_mod
+    from online.adapt import photometric_of
+    from online.finetune import to_tensors
+    from online.trainer import Trainer
+
+    stepped, made = threading.Event(), []
+    real_step, real_annotator = Trainer.step, daemon_mod._proxy_annotator
+
+    def step(self, batch):  # the run ends only once the second held-back scene is stored
+        out = real_step(self, batch)
+        stepped.set()
+        assert wait_until(lambda: made[0].buffer.held_back >= 2)
+        return out
+
+    def late_annotator(tcfg):  # scenes 7-9 are labelled after the first step
+        label, calls = real_annotator(tcfg), []
+
+        def annotate(mv):
+            calls.append(1)
+            if len(calls) > 6:
+                assert stepped.wait(HANG_S)
+            return label(mv)
+        return annotate
+
+    monkeypatch.setattr(Trainer, "step", step)
+    monkeypatch.setattr(daemon_mod, "_proxy_annotator", late_annotator)
+    data = tmp_path / "scenes"
+    _record(data, 9)
+    cfg = load_rig(tiny_rig(tmp_path))
+    d = Daemon(cfg, DaemonOptions(data_dir=str(data), steps=2, holdout_every=4),
+               notifier=Notifier(None))
+    made.append(d)
+    start = Trainer(d.cfg.finetune.train)
+    with caplog.at_level("INFO", logger="rigd"):
+        assert d.run(threading.Event()) == 0
+    r = d.result
+    assert r["buffer_held_back"] == 2 and r["heldback_scenes"] == 2
+    assert "on the 2 held-back scene(s) of the end" in caplog.text
+    assert "at the start, on 1:" in caplog.text
+    # "before" is the start weights' score of both scenes
+    start.load_state_dict(d.loop._start_state)
+    hold = d.buffer.holdout()
+    both = [photometric_of(start, [to_tensors(hold.select([i]))]) for i in range(hold.size)]
+    assert abs(r["heldback_loss"]["before"] - sum(both) / 2) < 1e-6
+
+
 def test_a_run_that_made_the_held_back_loss_worse_says_it_kept_the_start_weights(
         tmp_path, monkeypatch):
     import online.adapt

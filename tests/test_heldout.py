@@ -87,7 +87,7 @@ def test_training_pairs_leave_out_copies_of_evaluation_images(tmp_path, monkeypa
 @pytest.mark.skipif(eval_data_dir() is None, reason="no $RIGD_EVAL_DATA")
 def test_the_brought_in_kitti2012_frames_have_real_ground_truth():
     frames = kitti_frames(eval_data_dir(), "kitti2012")
-    assert len(frames) == 3
+    assert len(frames) >= 3  # frames 0-2, and 70 since 2026-12-20
     for f in frames:
         mv = load_kitti(f)
         known = mv.gt_disparity > 0
