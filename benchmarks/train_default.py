@@ -135,7 +135,7 @@ def validate(trainer: Trainer, scenes: list[ProxiedScene]) -> dict[str, float]:
             hint, keep = (s.hint, s.hint_keep) if s.hint is not None else (s.proxy, s.keep)
             runs["g_"] = map_guides(hint, keep, s.scales, ["right"])
         for tag, guides in runs.items():
-            d = trainer.predict(t, guides)["right"][0][0, 0].numpy() / s.scales["right"]
+            d = trainer.predict(t, guides)["right"][0][0, 0].cpu().numpy() / s.scales["right"]
             m = disparity_metrics(d, s.extra["gt"])
             rows.setdefault(tag + "epe", []).append(m["epe"])
             rows.setdefault(tag + "bad2", []).append(m["bad2"])
@@ -150,7 +150,8 @@ def lr_at(step: int, total: int, lr: float, lr_min: float, warmup: int = 200) ->
     return lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * t))
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line (benchmarks/train_default_gpu.sh passes its flags here too)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="run folder (outside the repository)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
@@ -164,6 +165,9 @@ def main(argv=None) -> int:
     ap.add_argument("--w-proxy", type=float, default=LossConfig.w_proxy)
     ap.add_argument("--full-res-from", type=int, default=1500)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu",
+                    help="torch device of the trainer: cpu, cuda (mixed precision, "
+                         "TrainConfig.amp) or cuda:N")
     ap.add_argument("--checkpoint-every", type=int, default=100)
     ap.add_argument("--eval-every", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
@@ -190,7 +194,11 @@ def main(argv=None) -> int:
     ap.add_argument("--schedule-from", type=int, default=0,
                     help="step where the warm-up + cosine schedule starts (the --init weights' "
                          "step for a continuation run; repeat it with --resume)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     keep_freed_memory()  # the steps' freed memory stays for the next (rig/malloc.py)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -198,7 +206,7 @@ def main(argv=None) -> int:
     loss = LossConfig(w_proxy=args.w_proxy, full_res_from_step=args.full_res_from)
     cfg = TrainConfig(preset="small", lr=args.lr, batch=args.batch, loss=loss,
                       trainable=args.train_only, guide_train=args.train_only != "all")
-    trainer = Trainer(cfg, device="cpu")
+    trainer = Trainer(cfg, device=args.device)
     if args.resume and (out / "last.pt").exists():
         load_checkpoint(out / "last.pt", trainer)
     elif args.init:
