@@ -54,7 +54,15 @@ log = logging.getLogger("rigd.online.numerics")
 # ≤ 0.13 px. A broken kernel is off by orders of magnitude (NaN, 1e33), so the bars sit well
 # above the noise and far below that.
 GRAD_TOL = 0.25  # all gradients together, relative L2
-GRAD_TOL_PARAM = 1.0  # any one parameter, relative L2 (floored at 1e-3 of the largest norm)
+GRAD_TOL_PARAM = 1.0  # any one parameter, relative L2 (floored at GRAD_FLOOR of the largest norm)
+# A parameter whose float32 gradient is under this share of the largest parameter gradient is
+# judged by its error against that floor, not against its own norm. At 1e-3, the default
+# weights of 2026-12-20 (step 11500) failed the check on AMX: the feature extractor's convs,
+# at 1.3-4.5e-3 of the largest norm on the check's 48×96 triplet, came out 1.2-2.7 off
+# (bf16 rounding noise through the cost volume), while the whole gradient was within 1.5 %,
+# the disparity within 0.05 px, and that very net had trained 4500 bf16 steps, none skipped.
+# The kernel faults the check is for give NaN or ~1e33 (caught at any floor).
+GRAD_FLOOR = 1e-2
 DISP_TOL_PX = 0.5
 # bf16 is kept only where it is right *and* pays: its step at most this share of float32's.
 # The check's small step tracks the 256×512 fine-tune step's ratio (measured here: AMX 0.65 vs
@@ -69,7 +77,7 @@ PROBE_CHANNELS = 24
 PROBE_DILATION = 2
 
 # Part of the cache key: a change to what the check decides on makes every machine check anew.
-CHECK_VERSION = 2
+CHECK_VERSION = 3  # 3: GRAD_FLOOR 1e-3 → 1e-2; the key has the check's weights
 ENV_VARS = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "ONEDNN_DEFAULT_FPMATH_MODE")
 
 
@@ -134,11 +142,18 @@ def onednn_isa() -> str:
 def cache_key(preset) -> str:
     """What the decision depends on: the check itself (CHECK_VERSION), and what the kernels
     oneDNN picks depend on: CPU model and flags, the ISA caps, torch and its oneDNN, torch's
-    thread count, and the preset's layers."""
+    thread count, and the preset's layers; and the weights the check runs (check_net: new
+    default weights are a new check)."""
+    from online.checkpoint import DEFAULT_WEIGHTS
     from online.native import _cpu_key
 
+    try:
+        st = Path(DEFAULT_WEIGHTS).stat()
+        weights = f"{st.st_size}:{st.st_mtime_ns}"
+    except OSError:
+        weights = "none"
     parts = [f"check {CHECK_VERSION}", _cpu_key(), torch.__version__, str(torch.backends.mkldnn.is_available()),
-             str(torch.get_num_threads()), repr(preset),
+             str(torch.get_num_threads()), repr(preset), weights,
              *(f"{k}={os.environ.get(k, '')}" for k in ENV_VARS)]
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 
@@ -265,7 +280,7 @@ def check_bf16_step(preset, nchw_dilated: bool = False,
         if not torch.isfinite(gb).all():
             worst, worst_rel = name, float("inf")
             break
-        rel = float((gb - gf).norm() / max(float(gf.norm()), 1e-3 * scale, 1e-12))
+        rel = float((gb - gf).norm() / max(float(gf.norm()), GRAD_FLOOR * scale, 1e-12))
         if rel > worst_rel:
             worst, worst_rel = name, rel
     names = [n for n in g_f if n in g_b]
