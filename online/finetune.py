@@ -490,7 +490,7 @@ class FinetuneLoop:
             from online.adapt import photometric_of
 
             # one scene at a time, for the same reason as the evaluation below
-            per_scene = [to_tensors(hold.select([i]), self.device) for i in range(hold.size)]
+            per_scene = self._per_scene(hold)
             losses: list[float] = []
             for b in per_scene:
                 if self._stop.is_set():
@@ -555,6 +555,10 @@ class FinetuneLoop:
             self.end_metrics = self.evaluate(self.eval_set)
         return self.summary()
 
+    def _per_scene(self, batch: Batch) -> list[dict]:
+        """``batch`` as one trainer batch per scene (held-back scoring, scene by scene)."""
+        return [to_tensors(batch.select([i]), self.device) for i in range(batch.size)]
+
     def _heldback_of_the_end(self) -> None:
         """Score the start weights again on every held-back scene the buffer holds now, when
         it holds others than at the start: the start's score is of the scenes stored when
@@ -568,7 +572,8 @@ class FinetuneLoop:
             return
         if sorted(hold.seqs.tolist()) == sorted(self._heldback_seqs):
             return
-        per_scene = [to_tensors(hold.select([i]), self.device) for i in range(hold.size)]
+        per_scene = self._per_scene(hold)
+        # the guard's reference is done with (the loop has stopped): it scores the start now
         self._reference.load_state_dict(copy.deepcopy(self._start_state))
         before = float(np.mean([photometric_of(self._reference, [b]) for b in per_scene]))
         log.info("held-back photometric loss of the start weights on the %d held-back scene(s) "

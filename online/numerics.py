@@ -253,6 +253,25 @@ def check_net(preset) -> nn.Module:
     return net
 
 
+def worst_parameter(g_b: dict[str, Tensor], g_f: dict[str, Tensor]) -> tuple[str, float]:
+    """(name, relative L2 error) of the parameter whose bf16 gradient ``g_b`` is furthest from
+    float32's ``g_f`` (name → gradient; names missing from ``g_b`` are skipped); inf for a
+    non-finite one. A gradient under GRAD_FLOOR of the largest float32 norm is judged against
+    that floor: a relative error of a near-zero gradient is noise."""
+    scale = max(float(g.norm()) for g in g_f.values())
+    worst, worst_rel = "", 0.0
+    for name, gf in g_f.items():
+        gb = g_b.get(name)
+        if gb is None:
+            continue
+        if not torch.isfinite(gb).all():
+            return name, float("inf")
+        rel = float((gb - gf).norm() / max(float(gf.norm()), GRAD_FLOOR * scale, 1e-12))
+        if rel > worst_rel:
+            worst, worst_rel = name, rel
+    return worst, worst_rel
+
+
 def check_bf16_step(preset, nchw_dilated: bool = False,
                     size: tuple[int, int] = CHECK_SIZE) -> Bf16Plan:
     """One training forward + backward of ``preset`` (:func:`check_net`) on
@@ -269,20 +288,7 @@ def check_bf16_step(preset, nchw_dilated: bool = False,
     if not (torch.isfinite(torch.tensor(loss_b)) and torch.isfinite(disp_b).all()):
         return Bf16Plan(False, nchw_dilated, f"the bf16 loss is {loss_b} (float32 {loss_f:.4g})",
                         seconds=time.perf_counter() - t0)
-    # parameters whose float32 gradient is tiny against the rest are compared by their
-    # share of the whole gradient (a relative error of a near-zero gradient is noise)
-    scale = max(float(g.norm()) for g in g_f.values())
-    worst, worst_rel = "", 0.0
-    for name, gf in g_f.items():
-        gb = g_b.get(name)
-        if gb is None:
-            continue
-        if not torch.isfinite(gb).all():
-            worst, worst_rel = name, float("inf")
-            break
-        rel = float((gb - gf).norm() / max(float(gf.norm()), GRAD_FLOOR * scale, 1e-12))
-        if rel > worst_rel:
-            worst, worst_rel = name, rel
+    worst, worst_rel = worst_parameter(g_b, g_f)
     names = [n for n in g_f if n in g_b]
     overall = _rel_err(torch.cat([g_b[n].flatten() for n in names]),
                        torch.cat([g_f[n].flatten() for n in names]))

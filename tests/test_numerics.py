@@ -234,3 +234,36 @@ def test_under_cpu_class(var, value, tmp_path):
                          capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stdout[-3000:]
     assert " passed" in res.stdout
+
+
+def test_worst_parameter_judges_a_tiny_gradient_by_the_floor_and_catches_faults():
+    big, tiny = torch.ones(100), torch.full((100,), 1e-4)  # tiny: 0.01 % of the largest norm
+    g_f = {"big": big, "tiny": tiny}
+    # the tiny gradient's bf16 value is all noise (100 % off its own norm), but the noise is
+    # 0.01 % of the largest gradient: judged against the 1 % floor, 1 % off
+    name, rel = numerics.worst_parameter({"big": big, "tiny": -tiny}, g_f)
+    assert rel < 0.05 and name == "tiny"
+    # a wrong gradient of a parameter above the floor counts at its own norm
+    name, rel = numerics.worst_parameter({"big": -big, "tiny": tiny}, g_f)
+    assert (name, rel) == ("big", pytest.approx(2.0))
+    # the faults the check is for: NaN and ~1e33, in the tiny one too
+    assert numerics.worst_parameter({"big": big, "tiny": tiny * float("nan")}, g_f) == (
+        "tiny", float("inf"))
+    assert numerics.worst_parameter({"big": big, "tiny": tiny * 1e37}, g_f)[1] > 1e20
+    assert numerics.worst_parameter({"big": big}, g_f) == ("", 0.0)  # "tiny" missing: skipped
+
+
+def test_new_default_weights_are_a_new_check(tmp_path, monkeypatch):
+    """check_net runs the shipped weights: other weights, another cache key."""
+    import online.checkpoint
+
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    a.write_bytes(b"x" * 10)
+    b.write_bytes(b"x" * 11)
+    monkeypatch.setattr(online.checkpoint, "DEFAULT_WEIGHTS", a)
+    key_a = numerics.cache_key(get_preset("small"))
+    assert numerics.cache_key(get_preset("small")) == key_a
+    monkeypatch.setattr(online.checkpoint, "DEFAULT_WEIGHTS", b)
+    assert numerics.cache_key(get_preset("small")) != key_a
+    monkeypatch.setattr(online.checkpoint, "DEFAULT_WEIGHTS", tmp_path / "none.pt")
+    assert numerics.cache_key(get_preset("small")) != key_a
