@@ -75,7 +75,12 @@ class CpuLedger:
         named = {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
         with self._lock:
             for tid, cpu in now.items():
-                self._seen[tid] = (self._group(named.get(tid)), cpu - self._start.get(tid, 0.0))
+                # a thread keeps the group it was first seen in: one that Python has joined
+                # can still be listed by /proc for a moment, nameless, and went to the pools
+                # group with all its time (seen on a loaded machine)
+                seen = self._seen.get(tid)
+                group = seen[0] if seen and tid not in named else self._group(named.get(tid))
+                self._seen[tid] = (group, cpu - self._start.get(tid, 0.0))
             out = dict.fromkeys(self.names(), 0.0)
             for group, cpu in self._seen.values():
                 out[group] += max(0.0, cpu)

@@ -41,6 +41,31 @@ def test_a_busy_thread_is_counted_in_its_group_and_kept_after_it_ends():
     assert thread_cpu_s() is not None and t.native_id not in thread_cpu_s()
 
 
+def test_a_joined_thread_still_listed_by_the_os_keeps_its_group(monkeypatch):
+    """Python's join returns before the kernel drops the thread: /proc may list it once more,
+    with no Python name. Its time stays in its group (it went to the pools group, and the
+    group it worked for read 0)."""
+    import rig.cputime as cputime
+
+    t = threading.Thread(target=lambda: None, name="burner-1")
+    t.start()
+    t.join(HANG_S)
+    times = {t.native_id: 0.0}
+    monkeypatch.setattr(cputime, "thread_cpu_s", lambda: dict(times))
+    ledger = CpuLedger({"burner": "work"}, pool_group="pools")
+    names = {t.native_id: t}  # the thread as Python listed it while it ran
+    monkeypatch.setattr(cputime.threading, "enumerate", lambda: list(names.values()))
+    times[t.native_id] = 0.3
+    assert ledger.sample()["work"] == pytest.approx(0.3)
+    names.clear()  # joined: Python no longer lists it, /proc still does
+    times[t.native_id] = 0.5
+    after = ledger.sample()
+    assert after["work"] == pytest.approx(0.5) and after["pools"] == 0.0
+    # a thread Python never started (a worker pool's) is in the pools group from the start
+    times[12345678] = 0.2
+    assert ledger.sample()["pools"] == pytest.approx(0.2)
+
+
 def test_shares_are_fractions_of_the_time_spent_between_samples():
     before = {"training": 10.0, "labels": 5.0, "other": 1.0}
     now = {"training": 19.0, "labels": 5.5, "other": 1.5}
