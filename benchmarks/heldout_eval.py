@@ -11,7 +11,9 @@ Methods, all center→right:
 - ``proxy_fill``: no network — the guided stage's hint (the multiscopic proxy, GUIDE_PROXY; on
   a pair SGBM's left–right check alone) with its holes filled by the row's background
   (online/baseline.py, ``rigd eval --method proxy``);
-- ``net``: the weights unguided; ``guided``: the weights with the hint (the guided stage).
+- ``net``: the weights unguided; ``guided``: the weights with the hint (the guided stage);
+  on three-view sets also ``both`` (unguided and guided): both side pairs matched, each pixel
+  from the pair with the smaller σ — what ``rigd infer CENTER RIGHT LEFT`` writes.
 
 Per set: EPE px, Bad-1 and Bad-2 % over every pixel with ground truth (per-scene means). Then
 **the hint's holes** (pixels with ground truth where the hint has no value: occlusions,
@@ -41,6 +43,7 @@ from benchmarks.depth_results import (
     _occluded,
     middlebury_set,
     net_predict,
+    net_predict_sides,
     proxied,
     sgbm_predict,
     trainer_from,
@@ -152,6 +155,13 @@ def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path]) -
         if tr.guided:
             preds[f"{label}_guided"] = [net_predict(tr, mv, h)
                                         for mv, h in zip(scenes, hints, strict=True)]
+        if all("left" in mv.images for mv in scenes):
+            # what `rigd infer` writes for a three-view set: both side pairs, each pixel from
+            # the pair with the smaller σ (a pixel hidden in the right view is seen in the left)
+            preds[f"{label}_both"] = [net_predict_sides(tr, mv) for mv in scenes]
+            if tr.guided:
+                preds[f"{label}_both_guided"] = [net_predict_sides(tr, mv, h)
+                                                 for mv, h in zip(scenes, hints, strict=True)]
     res: dict = {"set": name, "n_scenes": len(scenes), "methods": {}}
     masks = []
     for mv, h in zip(scenes, hints, strict=True):
@@ -186,9 +196,11 @@ LABELS = {"sgbm": "StereoSGBM center→right", "proxy_fill": "no network: proxy 
 def _label(method: str) -> str:
     if method in LABELS:
         return LABELS[method]
-    if method.endswith("_guided"):
-        return f"{method[:-len('_guided')]}, guided"
-    return f"{method}, unguided"
+    mode = "guided" if method.endswith("_guided") else "unguided"
+    method = method.removesuffix("_guided")
+    if method.endswith("_both"):
+        return f"{method.removesuffix('_both')}, {mode}, both side pairs (rigd infer with LEFT)"
+    return f"{method}, {mode}"
 
 
 def _f(x: float) -> str:

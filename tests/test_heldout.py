@@ -105,7 +105,12 @@ def sim_scenes():
 def test_heldout_eval_scores_every_method_and_the_hint_holes(sim_scenes):
     res = heldout_eval.evaluate_set("sim", sim_scenes, {"default": DEFAULT_WEIGHTS})
     ms = res["methods"]
-    assert set(ms) == {"sgbm", "proxy_fill", "default", "default_guided"}
+    assert set(ms) == {"sgbm", "proxy_fill", "default", "default_guided", "default_both",
+                       "default_both_guided"}
+    # both side pairs (a three-view set): a pixel hidden in the right view is matched in the
+    # left one, so where the right view is blind the fused map is the better one
+    both, one = ms["default_both"]["mean"], ms["default"]["mean"]
+    assert both["holes_occluded_epe"] < one["holes_occluded_epe"]
     assert ms["proxy_fill"]["mean"]["all_epe"] < ms["sgbm"]["mean"]["all_epe"]
     assert 0.0 < res["holes_share"] < 0.5
     for method in ms.values():
@@ -115,6 +120,7 @@ def test_heldout_eval_scores_every_method_and_the_hint_holes(sim_scenes):
             assert parts == row["holes_n"] < row["all_n"]
     table = heldout_eval.table_all([res])
     assert "no network: proxy + row fill" in table and "default, guided" in table
+    assert "default, unguided, both side pairs (rigd infer with LEFT)" in table
     holes = heldout_eval.table_holes([res])
     assert "row fill of the hint" in holes and "StereoSGBM" not in holes
     (line,) = heldout_eval.verdict([res])
