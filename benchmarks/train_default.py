@@ -99,10 +99,11 @@ def real_triplets(step: int, read_eval_data: bool = False) -> list[ProxiedScene]
 
 
 def real_pairs(dirs: list[str], widths: list[int], crop: tuple[int, int]) -> list[ProxiedScene]:
-    """Unlabelled rectified pairs (``<dir>/**/left.*`` + ``right.*``, capture.datasets.load_pair)
-    at each of ``widths`` px wide (a scale augmentation: the same scene at several sizes), each
-    with its proxy (SGBM's left–right check on a pair). Pairs smaller than ``crop`` at a width
-    are left out there."""
+    """Unlabelled rectified pairs (``<dir>/**/left.*`` + ``right.*``, capture.datasets.load_pair;
+    a folder with ``center.*`` too is a collinear three-view set) at each of ``widths`` px wide
+    (a scale augmentation: the same scene at several sizes), each with its proxy (SGBM's
+    left–right check on a pair, the three-view cross-check on a set). Sets smaller than
+    ``crop`` at a width are left out there."""
     from capture.datasets import load_pair, pair_at_width, pair_folders
 
     thumbs = evaluation_thumbnails()
@@ -121,6 +122,13 @@ def real_pairs(dirs: list[str], widths: list[int], crop: tuple[int, int]) -> lis
                     continue
                 out.append(scene_from_multiview(mv, f"pair-{folder.parent.name}-{folder.name}-w{w}"))
     return out
+
+
+def split_by_views(scenes: list[ProxiedScene]) -> tuple[list[ProxiedScene], list[ProxiedScene]]:
+    """(two-view pairs, three-view sets) of ``scenes``: a batch holds one set of views, so the
+    two are drawn apart."""
+    three = [s for s in scenes if "left" in s.images]
+    return [s for s in scenes if "left" not in s.images], three
 
 
 def validate(trainer: Trainer, scenes: list[ProxiedScene]) -> dict[str, float]:
@@ -187,7 +195,8 @@ def parser() -> argparse.ArgumentParser:
                     help="stage-2 scenes of the wide-range sim (WIDE_SIM: disparities to ~62 px)")
     ap.add_argument("--real-dir", action="append", default=[],
                     help="folder of unlabelled rectified pairs (<pair>/left.png + right.png, any "
-                         "depth below; repeatable), self-supervised with their proxy; drawn "
+                         "depth below; with center.png: a collinear three-view set; "
+                         "repeatable), self-supervised with their proxy; drawn "
                          "alone in --real-fraction of the batches from --real-from on")
     ap.add_argument("--real-width", type=int, nargs="+", default=[620],
                     help="widths the pairs are resized to, px (each pair at each width)")
@@ -219,9 +228,10 @@ def main(argv=None) -> int:
         print("WARNING --read-eval-data: training on the evaluation-only shared Middlebury "
               "scenes; this run's held-out figures on them are contaminated", flush=True)
     pairs = real_pairs(args.real_dir, args.real_width, (160, 320)) if args.real_dir else []
+    pairs, multi = split_by_views(pairs)
     if args.real_dir:
-        print(f"real pairs: {len(pairs)} scene(s) from {', '.join(args.real_dir)} at widths "
-              f"{args.real_width}", flush=True)
+        print(f"real pairs: {len(pairs)} scene(s), three-view sets: {len(multi)} scene(s) from "
+              f"{', '.join(args.real_dir)} at widths {args.real_width}", flush=True)
     val_sim = sim_scenes(6, 640, 480, 560.0, seed=777, hard=False)
     # a continuation run that starts in stage 2 never draws from stage 1
     stage1 = (sim_scenes(300, 320, 240, 280.0, seed=3, hard=False) + real1
@@ -246,10 +256,11 @@ def main(argv=None) -> int:
                       + real1 + real2)
             print(f"stage 2: {len(stage2)} scenes", flush=True)
         scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (160, 320))
-        if (step >= max(args.stage2_at, args.real_from) and (real1 or pairs)
+        three = real1 + real2 + multi
+        if (step >= max(args.stage2_at, args.real_from) and (three or pairs)
                 and rng.random() < args.real_fraction):
             # pairs and triplets never share a batch (a batch has one set of views)
-            scenes = pairs if pairs and (not real1 or rng.random() < 0.5) else real1 + real2
+            scenes = pairs if pairs and (not three or rng.random() < 0.5) else three
         lr = lr_at(step - args.schedule_from, args.steps - args.schedule_from, args.lr, args.lr_min)
         for g in trainer.optimizer.param_groups:
             g["lr"] = lr

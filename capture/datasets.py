@@ -183,17 +183,22 @@ def _resized(images: dict[str, np.ndarray], gt: np.ndarray,
 def _pair_multiview(images: dict[str, np.ndarray], gt: np.ndarray | None,
                     extra: dict) -> Multiview:
     """A rectified two-view Multiview: ``center`` (the left camera, the reference) and
-    ``right`` one baseline to its right."""
+    ``right`` one baseline to its right; with a ``left`` image too, a three-view one (``left``
+    one baseline to the left of ``center``: a collinear, equally spaced set)."""
     return Multiview(
         images=images,
         timestamps_ns=dict.fromkeys(images, 0),
-        positions_m={"center": 0.0, "right": 1.0},
+        positions_m={v: VIEW_POSITIONS[v] for v in images},
         rig_kind="dataset",
         rectified=True,
         gt_disparity=gt,
         occlusion={},
         extra=extra,
     )
+
+
+#: positions (in baselines) of the views of an unlabelled set
+VIEW_POSITIONS = {"left": -1.0, "center": 0.0, "right": 1.0}
 
 
 #: file stems of an unlabelled rectified pair's folder
@@ -221,17 +226,24 @@ def pair_folders(root: str | Path) -> list[Path]:
 def load_pair(folder: str | Path, width: int | None = None) -> Multiview:
     """An unlabelled rectified stereo pair (``folder/left.*``, ``folder/right.*``) as a two-view
     Multiview (left = ``center``, the reference), area-resized to ``width`` px wide (the
-    height keeps the aspect; disparities scale with the width). No ground truth: for
-    self-supervised training only."""
+    height keeps the aspect; disparities scale with the width). A folder that also holds
+    ``center.*`` is a collinear three-view set, the cameras equally spaced: ``center`` is the
+    reference, ``left`` and ``right`` one baseline to either side (a light-field row, a rail).
+    No ground truth: for self-supervised training only."""
     folder = Path(folder)
     paths = {s: _pair_file(folder, s) for s in PAIR_STEMS}
     if any(p is None for p in paths.values()):
         raise DataError(f"pair folder {str(folder)!r}: expected left.<ext> and right.<ext>")
-    images = {"center": _imread_rgb(paths["left"]), "right": _imread_rgb(paths["right"])}
-    if images["center"].shape != images["right"].shape:
-        raise DataError(f"pair folder {str(folder)!r}: left {images['center'].shape[:2]} and "
-                        f"right {images['right'].shape[:2]} differ in size; a rectified pair "
-                        f"has one size")
+    middle = _pair_file(folder, "center")
+    if middle is None:
+        images = {"center": _imread_rgb(paths["left"]), "right": _imread_rgb(paths["right"])}
+    else:
+        images = {"left": _imread_rgb(paths["left"]), "center": _imread_rgb(middle),
+                  "right": _imread_rgb(paths["right"])}
+    sizes = {v: im.shape[:2] for v, im in images.items()}
+    if len(set(sizes.values())) > 1:
+        raise DataError(f"pair folder {str(folder)!r}: the views' sizes {sizes} differ; a "
+                        f"rectified set has one size")
     mv = _pair_multiview(images, None, {"dataset": "pairs", "scene": folder.name, "scale": 1.0})
     return pair_at_width(mv, width) if width else mv
 

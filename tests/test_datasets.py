@@ -96,6 +96,33 @@ def test_unlabelled_pairs_are_found_and_scaled(tmp_path):
     assert abs(float(np.median(ps.proxy[8:-8, 20:-8][inner])) - 3.0) < 0.5
 
 
+def test_a_folder_with_a_center_view_is_a_collinear_three_view_set(tmp_path):
+    from capture.datasets import load_pair, pair_at_width, pair_folders
+    from online.adapt import ProxiedScene
+
+    rng = np.random.default_rng(5)
+    center = cv2.GaussianBlur(rng.integers(0, 255, (96, 200, 3), dtype=np.uint8), (3, 3), 0)
+    folder = tmp_path / "src" / "row"
+    folder.mkdir(parents=True)
+    # a point at x in center is at x + 5 in the left view and x - 5 in the right one
+    for view, shift in (("left", 5), ("center", 0), ("right", -5)):
+        cv2.imwrite(str(folder / f"{view}.png"), np.roll(center, shift, axis=1))
+    (found,) = pair_folders(tmp_path / "src")
+    full = load_pair(found)
+    assert np.array_equal(full.images["center"], center[..., ::-1])  # the reference (RGB)
+    mv = pair_at_width(full, 100)
+    assert set(mv.images) == {"left", "center", "right"} and mv.extra["scale"] == 0.5
+    assert mv.positions_m == {"left": -1.0, "center": 0.0, "right": 1.0}
+    # the three-view proxy (both side pairs cross-checked) finds the 2.5 px of the half size
+    ps = ProxiedScene.from_multiview(mv, "row")
+    inner = ps.keep[8:-8, 12:-12]
+    assert inner.mean() > 0.5
+    assert abs(float(np.median(ps.proxy[8:-8, 12:-12][inner])) - 2.5) < 0.5
+    cv2.imwrite(str(folder / "center.png"), center[:, :150])
+    with pytest.raises(DataError, match="sizes .* differ"):
+        load_pair(found)
+
+
 def test_unlabelled_pair_bad_input(tmp_path):
     from capture.datasets import load_pair, pair_folders
 
@@ -103,7 +130,7 @@ def test_unlabelled_pair_bad_input(tmp_path):
         pair_folders(tmp_path / "nope")
     _write_pair(tmp_path / "p")
     cv2.imwrite(str(tmp_path / "p" / "right.jpg"), np.zeros((50, 50, 3), np.uint8))
-    with pytest.raises(DataError, match="differ in size"):
+    with pytest.raises(DataError, match="sizes .* differ"):
         load_pair(tmp_path / "p")
     (tmp_path / "q").mkdir()
     with pytest.raises(DataError, match="expected left"):

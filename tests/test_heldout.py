@@ -84,6 +84,30 @@ def test_training_pairs_leave_out_copies_of_evaluation_images(tmp_path, monkeypa
     assert [s.name for s in scenes] == ["pair-pairs-other-w400"]
 
 
+def test_training_reads_three_view_sets_beside_pairs_and_draws_them_apart(tmp_path):
+    from online.adapt import sample_batch
+
+    rng = np.random.default_rng(6)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (192, 400, 3), np.uint8), (5, 5), 0)
+    pair, row = tmp_path / "real" / "pair", tmp_path / "real" / "row"
+    for folder in (pair, row):
+        folder.mkdir(parents=True)
+    cv2.imwrite(str(pair / "left.png"), img)
+    cv2.imwrite(str(pair / "right.png"), np.roll(img, -4, axis=1))
+    for view, shift in (("left", 6), ("center", 0), ("right", -6)):
+        cv2.imwrite(str(row / f"{view}.png"), np.roll(img, shift, axis=1))
+    pairs, three = train_default.split_by_views(
+        train_default.real_pairs([str(tmp_path / "real")], [400], (160, 320)))
+    assert [s.name for s in pairs] == ["pair-real-pair-w400"]
+    assert [s.name for s in three] == ["pair-real-row-w400"]
+    # the set's proxy is the three-view cross-check: 6 px, from both side views
+    (s,) = three
+    assert set(s.images) == {"left", "center", "right"}
+    assert abs(float(np.median(s.proxy[s.keep])) - 6.0) < 0.5
+    batch = sample_batch(three, 2, (160, 320), rng)
+    assert batch["images"]["left"].shape == batch["images"]["right"].shape == (2, 3, 160, 320)
+
+
 @pytest.mark.skipif(eval_data_dir() is None, reason="no $RIGD_EVAL_DATA")
 def test_the_brought_in_kitti2012_frames_have_real_ground_truth():
     frames = kitti_frames(eval_data_dir(), "kitti2012")
