@@ -259,8 +259,9 @@ def main(argv=None) -> int:
         three = real1 + real2 + multi
         if (step >= max(args.stage2_at, args.real_from) and (three or pairs)
                 and rng.random() < args.real_fraction):
-            # pairs and triplets never share a batch (a batch has one set of views)
-            scenes = pairs if pairs and (not three or rng.random() < 0.5) else three
+            # pairs and triplets never share a batch (a batch has one set of views); each
+            # real scene is as likely as any other (a few three-view sets are not half the draws)
+            scenes = pairs if rng.random() < len(pairs) / (len(pairs) + len(three)) else three
         lr = lr_at(step - args.schedule_from, args.steps - args.schedule_from, args.lr, args.lr_min)
         for g in trainer.optimizer.param_groups:
             g["lr"] = lr
