@@ -89,17 +89,22 @@ def finetune(scenes_dir: Path, ckpt_dir: Path, steps: int, start: Path, holdout_
 
 
 def criteria(res: dict) -> list[str]:
-    """The issue's two lines: unguided Bad-2 −30 % or better, guided Bad-2 not raised."""
+    """The issue's two lines: unguided Bad-2 −30 % or better, guided Bad-2 not raised; on a
+    three-view set the same two again for both side pairs (what ``rigd infer`` writes there)."""
     m = res["methods"]
     out = []
-    b0, b1 = m["start"]["mean"]["all_bad2"], m["adapted"]["mean"]["all_bad2"]
-    change = (b1 - b0) / b0 * 100 if b0 > 0 else float("nan")
-    out.append(f"unguided Bad-2 {b0:.2f} → {b1:.2f} % ({change:+.0f} %; the bar: −30 % or "
-               f"better): {'met' if change <= -30 else 'not met'}")
-    if "start_guided" in m and "adapted_guided" in m:
-        g0, g1 = m["start_guided"]["mean"]["all_bad2"], m["adapted_guided"]["mean"]["all_bad2"]
-        out.append(f"guided Bad-2 {g0:.2f} → {g1:.2f} % (the bar: not raised): "
-                   f"{'met' if g1 <= g0 else 'not met'}")
+    for tag, what in (("", ""), ("_both", ", both side pairs")):
+        if f"start{tag}" not in m or f"adapted{tag}" not in m:
+            continue  # both side pairs: three-view sets only
+        b0, b1 = m[f"start{tag}"]["mean"]["all_bad2"], m[f"adapted{tag}"]["mean"]["all_bad2"]
+        change = (b1 - b0) / b0 * 100 if b0 > 0 else float("nan")
+        out.append(f"unguided{what} Bad-2 {b0:.2f} → {b1:.2f} % ({change:+.0f} %; the bar: "
+                   f"−30 % or better): {'met' if change <= -30 else 'not met'}")
+        if f"start{tag}_guided" in m and f"adapted{tag}_guided" in m:
+            g0 = m[f"start{tag}_guided"]["mean"]["all_bad2"]
+            g1 = m[f"adapted{tag}_guided"]["mean"]["all_bad2"]
+            out.append(f"guided{what} Bad-2 {g0:.2f} → {g1:.2f} % (the bar: not raised): "
+                       f"{'met' if g1 <= g0 else 'not met'}")
     return out
 
 

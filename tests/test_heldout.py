@@ -173,7 +173,13 @@ def test_adapt_heldout_exports_without_ground_truth_and_judges_by_the_issue_bars
     ok = criteria(res(10.0, 6.0, 2.0, 2.0))
     assert ok[0].endswith(": met") and "-40 %" in ok[0] and ok[1].endswith(": met")
     bad = criteria(res(10.0, 8.0, 2.0, 2.1))
-    assert bad[0].endswith("not met") and bad[1].endswith("not met")
+    assert bad[0].endswith("not met") and bad[1].endswith("not met") and len(bad) == 2
+    three = res(10.0, 8.0, 2.0, 2.0)
+    three["methods"].update({"start_both": {"mean": {"all_bad2": 9.0}},
+                             "adapted_both": {"mean": {"all_bad2": 5.0}}})
+    lines = criteria(three)
+    assert lines[2].startswith("unguided, both side pairs Bad-2 9.00 → 5.00 %")
+    assert lines[2].endswith(": met") and len(lines) == 3
 
 
 def test_finetune_refuses_a_holdout_period_below_two(tmp_path, capsys):
