@@ -227,8 +227,9 @@ def main(argv=None) -> int:
     if args.read_eval_data:
         print("WARNING --read-eval-data: training on the evaluation-only shared Middlebury "
               "scenes; this run's held-out figures on them are contaminated", flush=True)
-    pairs = real_pairs(args.real_dir, args.real_width, (160, 320)) if args.real_dir else []
-    pairs, multi = split_by_views(pairs)
+    pairs, multi = split_by_views(
+        real_pairs(args.real_dir, args.real_width, (160, 320)) if args.real_dir else [])
+    three = real1 + real2 + multi  # the real three-view scenes, drawn apart from the pairs
     if args.real_dir:
         print(f"real pairs: {len(pairs)} scene(s), three-view sets: {len(multi)} scene(s) from "
               f"{', '.join(args.real_dir)} at widths {args.real_width}", flush=True)
@@ -256,7 +257,6 @@ def main(argv=None) -> int:
                       + real1 + real2)
             print(f"stage 2: {len(stage2)} scenes", flush=True)
         scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (160, 320))
-        three = real1 + real2 + multi
         if (step >= max(args.stage2_at, args.real_from) and (three or pairs)
                 and rng.random() < args.real_fraction):
             # pairs and triplets never share a batch (a batch has one set of views); each
