@@ -10,6 +10,10 @@ triplets), which is logged, never used to choose a checkpoint.
     python -m benchmarks.train_default --out /tmp/rigd_default --hours 2
     python -m benchmarks.train_default --out /tmp/rigd_default --resume   # after a stop
 
+``--scene-cache DIR`` keeps the rendered sim scenes on disk (benchmarks/scene_cache.py; ~4 GB
+for the 600 stage-2 scenes): a restart reads them in ~20 s instead of rendering for 8–9 min
+on a 2-core CPU, and a code change that would alter them misses the cache.
+
 Stages (``--stages``, step boundaries): sim 320×240 + real triplets at step 1, then sim
 640×480 (+ the hard sim when available) + real triplets at steps 1 and 2. Log: OUT/log.jsonl,
 checkpoints OUT/last.pt (every ``--checkpoint-every`` steps, atomic) and OUT/step_N.pt.
@@ -18,6 +22,7 @@ checkpoints OUT/last.pt (every ``--checkpoint-every`` steps, atomic) and OUT/ste
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import time
@@ -28,6 +33,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import evaluation_thumbnails, is_evaluation_image, shared_data_dir
+from benchmarks.scene_cache import cached_scenes, source_digest
 from online.adapt import ProxiedScene, sample_batch
 from online.checkpoint import load_checkpoint, save_checkpoint
 from online.guide import GUIDE_PROXY, map_guides
@@ -56,7 +62,17 @@ WIDE_SIM = {"baseline_m": 0.06, "max_depth_m": 3.0}
 
 
 def sim_scenes(n: int, width: int, height: int, focal: float, seed: int,
-               hard: bool, **sim_kw) -> list[ProxiedScene]:
+               hard: bool, cache: Path | None = None, **sim_kw) -> list[ProxiedScene]:
+    """``n`` scenes of the sim (``hard``: its realism knob at 1), each with its proxy; read
+    from the disk cache ``cache`` (benchmarks/scene_cache.py) when they are there."""
+    params = dict(n=n, width=width, height=height, focal=focal, seed=seed, hard=hard, **sim_kw)
+    digest = source_digest(extra=inspect.getsource(scene_from_multiview)
+                           + inspect.getsource(_render_sim))
+    return cached_scenes(cache, params, lambda: _render_sim(**params), digest)
+
+
+def _render_sim(n: int, width: int, height: int, focal: float, seed: int,
+                hard: bool, **sim_kw) -> list[ProxiedScene]:
     from capture.sim import SimConfig, SimRig
 
     kw = dict(width=width, height=height, focal_px=focal, seed=seed, relayout_every=1, **sim_kw)
@@ -200,6 +216,10 @@ def parser() -> argparse.ArgumentParser:
                          "alone in --real-fraction of the batches from --real-from on")
     ap.add_argument("--real-width", type=int, nargs="+", default=[620],
                     help="widths the pairs are resized to, px (each pair at each width)")
+    ap.add_argument("--scene-cache", default=None,
+                    help="folder (outside the repository) that keeps the rendered sim scenes "
+                         "between starts (benchmarks/scene_cache.py): a restart then reads "
+                         "them in seconds instead of rendering for minutes")
     ap.add_argument("--schedule-from", type=int, default=0,
                     help="step where the warm-up + cosine schedule starts (the --init weights' "
                          "step for a continuation run; repeat it with --resume)")
@@ -233,9 +253,10 @@ def main(argv=None) -> int:
     if args.real_dir:
         print(f"real pairs: {len(pairs)} scene(s), three-view sets: {len(multi)} scene(s) from "
               f"{', '.join(args.real_dir)} at widths {args.real_width}", flush=True)
-    val_sim = sim_scenes(6, 640, 480, 560.0, seed=777, hard=False)
+    cache = Path(args.scene_cache) if args.scene_cache else None
+    val_sim = sim_scenes(6, 640, 480, 560.0, seed=777, hard=False, cache=cache)
     # a continuation run that starts in stage 2 never draws from stage 1
-    stage1 = (sim_scenes(300, 320, 240, 280.0, seed=3, hard=False) + real1
+    stage1 = (sim_scenes(300, 320, 240, 280.0, seed=3, hard=False, cache=cache) + real1
               if trainer.step_count < args.stage2_at else [])
     print(f"scenes ready in {time.monotonic() - t0:.0f} s: stage1 {len(stage1)}, real "
           f"{len(real1)}+{len(real2)}", flush=True)
@@ -251,9 +272,10 @@ def main(argv=None) -> int:
         if args.hours and time.monotonic() - t_start > args.hours * 3600:
             break
         if step >= args.stage2_at and stage2 is None:
-            stage2 = (sim_scenes(200, 640, 480, 560.0, seed=1, hard=False)
-                      + sim_scenes(200, 640, 480, 560.0, seed=11, hard=True)
-                      + sim_scenes(args.sim_wide, 640, 480, 560.0, seed=21, hard=False, **WIDE_SIM)
+            stage2 = (sim_scenes(200, 640, 480, 560.0, seed=1, hard=False, cache=cache)
+                      + sim_scenes(200, 640, 480, 560.0, seed=11, hard=True, cache=cache)
+                      + sim_scenes(args.sim_wide, 640, 480, 560.0, seed=21, hard=False,
+                                   cache=cache, **WIDE_SIM)
                       + real1 + real2)
             print(f"stage 2: {len(stage2)} scenes", flush=True)
         scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (160, 320))
