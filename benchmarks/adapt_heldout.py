@@ -31,9 +31,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from benchmarks.common import eval_data_dir, shared_data_dir
-from benchmarks.depth_results import middlebury_set
-from benchmarks.heldout_eval import evaluate_set, kitti_set, middlebury2014_set, table_all
+from benchmarks.heldout_eval import SET_KEYS, SHARED_KEYS, evaluate_set, heldout_set, table_all
 from capture.multiview import Multiview
 from online.checkpoint import DEFAULT_WEIGHTS
 from rig.errors import DataError
@@ -41,25 +39,13 @@ from rig.errors import DataError
 ROOT = Path(__file__).resolve().parent.parent
 
 
-SETS = ("middlebury", "kitti2015", "kitti2012", "kitti2015more", "middlebury2014")
-
-
 def load_set(key: str) -> tuple[str, list[Multiview]]:
     """(name, scenes with ground truth) of one held-out set; DataError when its data is absent."""
-    shared, extra = shared_data_dir(), eval_data_dir()
-    if key == "middlebury" and shared is not None:
-        return "Middlebury triplets (shared)", middlebury_set(shared)
-    if key == "kitti2015" and shared is not None:
-        return "KITTI 2015 (shared, half size)", kitti_set(shared, "kitti2015")
-    if key == "kitti2012" and extra is not None:
-        return "KITTI 2012 (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2012")
-    if key == "kitti2015more" and extra is not None:
-        return "KITTI 2015 more (RIGD_EVAL_DATA, half size)", kitti_set(extra, "kitti2015")
-    if key == "middlebury2014" and extra is not None:
-        return "Middlebury 2014 (RIGD_EVAL_DATA, quarter size)", middlebury2014_set(extra)
-    where = ("../shared/data or $RIGD_DATA" if key in ("middlebury", "kitti2015")
-             else "$RIGD_EVAL_DATA")
-    raise DataError(f"--set {key}: its data is not here; expected it under {where}")
+    found = heldout_set(key)
+    if found is None or not found[1]:
+        where = "../shared/data or $RIGD_DATA" if key in SHARED_KEYS else "$RIGD_EVAL_DATA"
+        raise DataError(f"--set {key}: its data is not here; expected it under {where}")
+    return found
 
 
 def export_scenes(scenes: list[Multiview], out: Path) -> int:
@@ -110,7 +96,7 @@ def criteria(res: dict) -> list[str]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--set", choices=SETS, default="middlebury")
+    ap.add_argument("--set", choices=SET_KEYS, default="middlebury")
     ap.add_argument("--work", required=True, help="a new folder outside the repository")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--checkpoint", default=str(DEFAULT_WEIGHTS), help="the start weights")

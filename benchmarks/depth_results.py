@@ -105,11 +105,19 @@ def net_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None)
 def net_predict_sides(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None) -> np.ndarray:
     """Both side pairs matched, each pixel from the pair with the smaller σ (what ``rigd
     infer`` writes with a left image), in reference px; ``ps`` as in :func:`net_predict`."""
+    return net_predict_views(trainer, mv, ps)[1]
+
+
+def net_predict_views(trainer: Trainer, mv: Multiview,
+                      ps: ProxiedScene | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(center–right alone as :func:`net_predict`, the side pairs fused as
+    :func:`net_predict_sides`), both from one match of every side view, reference px."""
     views = [v for v in ("left", "center", "right") if v in mv.images]
     out = trainer.predict(_view_tensors(mv, views),
                           _guides(mv, ps, [v for v in views if v != "center"]))
     d, _ = fuse_sides(out, {v: float(mv.scale(v)) for v in out})
-    return d[0, 0].numpy()
+    right = out["right"][0][0, 0].numpy() / float(mv.scale("right"))
+    return right, d[0, 0].numpy()
 
 
 def proxy_fused_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene) -> np.ndarray:

@@ -43,7 +43,7 @@ from benchmarks.depth_results import (
     _occluded,
     middlebury_set,
     net_predict,
-    net_predict_sides,
+    net_predict_views,
     proxied,
     sgbm_predict,
     trainer_from,
@@ -85,27 +85,40 @@ def _size(scale: float) -> str:
     return {1.0: "full", 0.5: "half", 0.25: "quarter", 0.125: "eighth"}.get(scale, f"{scale:g}×")
 
 
-def heldout_sets(quick: bool = False, scale: float = 1.0) -> list[tuple[str, list[Multiview]]]:
-    """(name, scenes) of every held-out set whose data is here; ``quick``: two scenes each;
-    ``scale``: the two-view sets at that fraction of their usual size (KITTI half, Middlebury
-    2014 quarter), the Middlebury triplets then left out (they have one size)."""
-    n = 2 if quick else 0
+#: every held-out set, in the tables' order: the shared data's two, then $RIGD_EVAL_DATA's three
+SET_KEYS = ("middlebury", "kitti2015", "kitti2012", "kitti2015more", "middlebury2014")
+#: where each key's data lives (for the message when it is absent)
+SHARED_KEYS = ("middlebury", "kitti2015")
+
+
+def heldout_set(key: str, n: int = 0, scale: float = 1.0) -> tuple[str, list[Multiview]] | None:
+    """(name, scenes with ground truth) of the held-out set ``key`` (:data:`SET_KEYS`), None
+    when its data is not here; ``n``: its first n scenes (0: all); ``scale``: a two-view set at
+    that fraction of its usual size (KITTI half, Middlebury 2014 quarter), the Middlebury
+    triplets (one size) then None."""
+    if key not in SET_KEYS:
+        raise KeyError(key)
+    root = shared_data_dir() if key in SHARED_KEYS else eval_data_dir()
+    if root is None:
+        return None
     k, m = 0.5 * scale, 0.25 * scale
-    out = []
-    shared = shared_data_dir()
-    if shared is not None:
-        if scale == 1.0:
-            out.append(("Middlebury triplets (shared)", middlebury_set(shared, n)))
-        out.append((f"KITTI 2015 (shared, {_size(k)} size)", kitti_set(shared, "kitti2015", n, k)))
-    extra = eval_data_dir()
-    if extra is not None:
-        out.append((f"KITTI 2012 (RIGD_EVAL_DATA, {_size(k)} size)",
-                    kitti_set(extra, "kitti2012", n, k)))
-        out.append((f"KITTI 2015 more (RIGD_EVAL_DATA, {_size(k)} size)",
-                    kitti_set(extra, "kitti2015", n, k)))
-        out.append((f"Middlebury 2014 (RIGD_EVAL_DATA, {_size(m)} size)",
-                    middlebury2014_set(extra, n, scale)))
-    return [(name, scenes) for name, scenes in out if scenes]
+    if key == "middlebury":
+        return ("Middlebury triplets (shared)", middlebury_set(root, n)) if scale == 1.0 else None
+    if key == "kitti2015":
+        return f"KITTI 2015 (shared, {_size(k)} size)", kitti_set(root, "kitti2015", n, k)
+    if key == "kitti2012":
+        return f"KITTI 2012 (RIGD_EVAL_DATA, {_size(k)} size)", kitti_set(root, "kitti2012", n, k)
+    if key == "kitti2015more":
+        return (f"KITTI 2015 more (RIGD_EVAL_DATA, {_size(k)} size)",
+                kitti_set(root, "kitti2015", n, k))
+    return f"Middlebury 2014 (RIGD_EVAL_DATA, {_size(m)} size)", middlebury2014_set(root, n, scale)
+
+
+def heldout_sets(quick: bool = False, scale: float = 1.0) -> list[tuple[str, list[Multiview]]]:
+    """(name, scenes) of every held-out set whose data is here (:func:`heldout_set`);
+    ``quick``: two scenes each."""
+    sets = [heldout_set(key, 2 if quick else 0, scale) for key in SET_KEYS]
+    return [s for s in sets if s is not None and s[1]]
 
 
 # ------------------------------------------------------------------------------- scoring
@@ -151,17 +164,25 @@ def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path]) -
     }
     for label, path in weights.items():
         tr = trainer_from(Path(path), 0.0, 1e-4)  # inference only: lr unused
-        preds[label] = [net_predict(tr, mv) for mv in scenes]
+        three = all("left" in mv.images for mv in scenes)
+        runs = {label: None}
         if tr.guided:
-            preds[f"{label}_guided"] = [net_predict(tr, mv, h)
-                                        for mv, h in zip(scenes, hints, strict=True)]
-        if all("left" in mv.images for mv in scenes):
-            # what `rigd infer` writes for a three-view set: both side pairs, each pixel from
-            # the pair with the smaller σ (a pixel hidden in the right view is seen in the left)
-            preds[f"{label}_both"] = [net_predict_sides(tr, mv) for mv in scenes]
-            if tr.guided:
-                preds[f"{label}_both_guided"] = [net_predict_sides(tr, mv, h)
-                                                 for mv, h in zip(scenes, hints, strict=True)]
+            runs[f"{label}_guided"] = hints
+        got: dict[str, list[np.ndarray]] = {}
+        for tag, guides in runs.items():
+            gs = guides or [None] * len(scenes)
+            if three:
+                # what `rigd infer` writes for a three-view set too: both side pairs, each
+                # pixel from the pair with the smaller σ (a pixel hidden in the right view is
+                # seen in the left); one match of both pairs gives center→right as well
+                both = [net_predict_views(tr, mv, h) for mv, h in zip(scenes, gs, strict=True)]
+                got[tag] = [r for r, _ in both]
+                got[tag.replace(label, f"{label}_both", 1)] = [f for _, f in both]
+            else:
+                got[tag] = [net_predict(tr, mv, h) for mv, h in zip(scenes, gs, strict=True)]
+        for tag in (label, f"{label}_guided", f"{label}_both", f"{label}_both_guided"):
+            if tag in got:  # the tables' order: unguided, guided, then both side pairs
+                preds[tag] = got[tag]
     res: dict = {"set": name, "n_scenes": len(scenes), "methods": {}}
     masks = []
     for mv, h in zip(scenes, hints, strict=True):

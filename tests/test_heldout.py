@@ -196,3 +196,18 @@ def test_the_wide_range_sim_teaches_the_top_of_the_disparity_range():
     base = train_default.sim_scenes(1, 640, 480, 560.0, seed=21, hard=False)
     top = [float(np.percentile(s.extra["gt"][s.extra["gt"] > 0], 99)) for s in (wide[0], base[0])]
     assert 45.0 < top[0] < 64.0 and top[1] < 40.0, top
+
+
+def test_a_held_out_set_whose_data_is_absent_is_named_with_where_to_put_it(monkeypatch):
+    from benchmarks.adapt_heldout import load_set
+    from benchmarks.heldout_eval import SET_KEYS, heldout_set, heldout_sets
+    from rig.errors import DataError
+
+    monkeypatch.delenv("RIGD_EVAL_DATA", raising=False)
+    assert heldout_set("kitti2012") is None
+    assert all(not name.endswith("(RIGD_EVAL_DATA, half size)") for name, _ in heldout_sets(quick=True))
+    with pytest.raises(DataError, match=r"--set kitti2012: .*\$RIGD_EVAL_DATA"):
+        load_set("kitti2012")
+    with pytest.raises(KeyError):
+        heldout_set("middlebury2005")  # never a held-out set of this project: reserved
+    assert "middlebury2005" not in SET_KEYS
