@@ -94,11 +94,13 @@ def _guides(mv: Multiview, ps: ProxiedScene | None, views) -> dict[str, torch.Te
     return map_guides(ps.proxy, ps.keep, {v: float(mv.scale(v)) for v in views}, views)
 
 
-def net_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None) -> np.ndarray:
+def net_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None,
+                auto_scale: bool = False) -> np.ndarray:
     """Center–right disparity in reference px (bf16 autocast on CPU, as the daemon); with the
-    scene's proxy ``ps`` as the hint of a guided net."""
-    d = trainer.predict(_view_tensors(mv, ("center", "right")),
-                        _guides(mv, ps, ["right"]))["right"][0][0, 0].numpy()
+    scene's proxy ``ps`` as the hint of a guided net; ``auto_scale``: at the scale the scene's
+    disparities suit the net (online/network.py ``match_auto``)."""
+    d = trainer.predict(_view_tensors(mv, ("center", "right")), _guides(mv, ps, ["right"]),
+                        auto_scale=auto_scale)["right"][0][0, 0].numpy()
     return d / float(mv.scale("right"))
 
 
@@ -108,13 +110,14 @@ def net_predict_sides(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None =
     return net_predict_views(trainer, mv, ps)[1]
 
 
-def net_predict_views(trainer: Trainer, mv: Multiview,
-                      ps: ProxiedScene | None = None) -> tuple[np.ndarray, np.ndarray]:
+def net_predict_views(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None,
+                      auto_scale: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(center–right alone as :func:`net_predict`, the side pairs fused as
     :func:`net_predict_sides`), both from one match of every side view, reference px."""
     views = [v for v in ("left", "center", "right") if v in mv.images]
     out = trainer.predict(_view_tensors(mv, views),
-                          _guides(mv, ps, [v for v in views if v != "center"]))
+                          _guides(mv, ps, [v for v in views if v != "center"]),
+                          auto_scale=auto_scale)
     d, _ = fuse_sides(out, {v: float(mv.scale(v)) for v in out})
     right = out["right"][0][0, 0].numpy() / float(mv.scale("right"))
     return right, d[0, 0].numpy()

@@ -151,10 +151,12 @@ def _mean(rows: list[dict]) -> dict[str, float]:
     return out
 
 
-def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path]) -> dict:
+def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path],
+                 auto: frozenset[str] = frozenset()) -> dict:
     """Every method of the module docstring on ``scenes`` (with ground truth); ``weights``:
     label → checkpoint, each scored unguided (``<label>``) and guided (``<label>_guided``, when
-    the net has a guided stage). Returns per-method per-scene rows and means, the hint's density
+    the net has a guided stage); the labels in ``auto`` at the scale each scene's disparities
+    suit the net (online/network.py ``match_auto``). Returns per-method per-scene rows and means, the hint's density
     and the share of ground-truth pixels in its holes."""
     t0 = time.monotonic()
     hints = proxied(scenes, GUIDE_PROXY)  # ground truth removed: the hint never sees it
@@ -175,11 +177,13 @@ def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path]) -
                 # what `rigd infer` writes for a three-view set too: both side pairs, each
                 # pixel from the pair with the smaller σ (a pixel hidden in the right view is
                 # seen in the left); one match of both pairs gives center→right as well
-                both = [net_predict_views(tr, mv, h) for mv, h in zip(scenes, gs, strict=True)]
+                both = [net_predict_views(tr, mv, h, label in auto)
+                        for mv, h in zip(scenes, gs, strict=True)]
                 got[tag] = [r for r, _ in both]
                 got[tag.replace(label, f"{label}_both", 1)] = [f for _, f in both]
             else:
-                got[tag] = [net_predict(tr, mv, h) for mv, h in zip(scenes, gs, strict=True)]
+                got[tag] = [net_predict(tr, mv, h, label in auto)
+                            for mv, h in zip(scenes, gs, strict=True)]
         for tag in (label, f"{label}_guided", f"{label}_both", f"{label}_both_guided"):
             if tag in got:  # the tables' order: unguided, guided, then both side pairs
                 preds[tag] = got[tag]
@@ -199,10 +203,11 @@ def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path]) -
     return res
 
 
-def run(sets: list[tuple[str, list[Multiview]]], weights: dict[str, Path]) -> dict:
+def run(sets: list[tuple[str, list[Multiview]]], weights: dict[str, Path],
+        auto: frozenset[str] = frozenset()) -> dict:
     results = []
     for name, scenes in sets:
-        r = evaluate_set(name, scenes, weights)
+        r = evaluate_set(name, scenes, weights, auto)
         print(f"[heldout] {name}: {len(scenes)} scenes in {r['time_s']:.0f} s", flush=True)
         results.append(r)
     return {"results": results, "weights": {k: str(v) for k, v in weights.items()},
@@ -285,6 +290,10 @@ def main(argv=None) -> int:
     ap.add_argument("--scale", type=float, default=1.0,
                     help="the two-view sets at this fraction of their usual size (KITTI half, "
                          "Middlebury 2014 quarter): how the net holds at other widths")
+    ap.add_argument("--auto-scale", action="store_true",
+                    help="also score every set of weights at the scale each scene's "
+                         "disparities suit the net (online/network.py match_auto; rows "
+                         "'<label>-auto')")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "heldout.json"))
     args = ap.parse_args(argv)
     keep_freed_memory()
@@ -293,11 +302,13 @@ def main(argv=None) -> int:
     for c in args.checkpoint:
         label = Path(c).stem
         weights[label if label not in weights else f"{label}_{len(weights)}"] = Path(c)
+    auto = frozenset(f"{label}-auto" for label in weights) if args.auto_scale else frozenset()
+    weights.update({a: weights[a.removesuffix("-auto")] for a in sorted(auto)})
     sets = heldout_sets(args.quick, args.scale)
     if not sets:
         raise SystemExit("no held-out set found: expected ../shared/data (or $RIGD_DATA) and/or "
                          "$RIGD_EVAL_DATA; see docs/RESULTS.md §0")
-    res = run(sets, weights)
+    res = run(sets, weights, auto)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1, default=float))
     print(table_all(res["results"]))

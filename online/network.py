@@ -570,6 +570,46 @@ def match_many(
     return out
 
 
+#: :func:`match_auto`: the share of the net's max disparity that an image's disparities (the
+#: 99.5th percentile of a first estimate) may fill once upsampled, and the widest image it
+#: upsamples to. Set on the sim alone (exact ground truth, no real image read): the shipped
+#: weights' unguided EPE on area-downscaled sim scenes at ×1 / ×2 / ×4 was 0.31 / 0.20 / 0.47 px
+#: with disparities to 16 px, 0.33 / 0.18 / 0.18 px to 8 px, and 0.36 / 0.73 px to 31 px: the
+#: net is best where disparities reach 25–35 px of its 64 and fails past ~60, so the factor
+#: stops at 0.75 × 64 = 48 px. The widest scenes it trained on are 820 px.
+AUTO_FILL = 0.75
+AUTO_MAX_WIDTH = 1024
+AUTO_MAX_UPSCALE = 4
+
+
+def auto_scale_factor(first: dict[str, tuple[Tensor, Tensor]], width: int, max_disp: int) -> int:
+    """The power of two f ≤ :data:`AUTO_MAX_UPSCALE` for :func:`match_auto`: the largest whose
+    f × (99.5th percentile of the first estimate's disparities, px, over every side view)
+    stays within :data:`AUTO_FILL` × ``max_disp`` and whose f × ``width`` within
+    :data:`AUTO_MAX_WIDTH`."""
+    d = torch.cat([disp.detach().float().flatten() for disp, _ in first.values()])
+    q = float(torch.quantile(d[:1 << 24], 0.995)) if d.numel() else 0.0  # quantile's size limit
+    f = 1
+    while (f * 2 <= AUTO_MAX_UPSCALE and q * f * 2 <= AUTO_FILL * max_disp
+           and width * f * 2 <= AUTO_MAX_WIDTH):
+        f *= 2
+    return f
+
+
+def match_auto(net: nn.Module, center: Tensor, sides: dict[str, Tensor],
+               guides: dict[str, Tensor] | None = None) -> tuple[dict[str, tuple[Tensor, Tensor]], int]:
+    """:func:`match_many` at the scale the scene's disparities suit the net (its own first
+    estimate decides, no label): images whose disparities would fill little of the net's
+    range are upsampled ×f first (:func:`auto_scale_factor`) and the maps brought back. A
+    small-baseline or low-resolution set (disparities of a few px) otherwise falls between the
+    coarse cost volume's 4-px slices. Returns (the maps as :func:`match_many`'s, f)."""
+    first = match_many(net, center, sides, guides)
+    f = auto_scale_factor(first, center.shape[-1], net.preset.max_disp)
+    if f == 1:
+        return first, 1
+    return _upscaled(net, center, sides, guides, f), f
+
+
 def match(net: nn.Module, center: Tensor, side: Tensor, view: str,
           min_width: int | None = None) -> tuple[Tensor, Tensor]:
     """Disparity and log σ of the center view against ``side`` seen from ``view``.

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from online import numerics
 from online.guide import drop_guide, pair_guides
 from online.multiscopic import LossConfig, loss_views, multiscopic_loss
-from online.network import MultiscopicNet, get_preset, match_many, with_max_disp
+from online.network import MultiscopicNet, get_preset, match_auto, match_many, with_max_disp
 from online.supervised import SupervisedConfig, add_supervised
 from rig.errors import ConfigError
 
@@ -345,11 +345,14 @@ class Trainer:
 
     @torch.no_grad()
     def predict(self, images: dict[str, Tensor], guides: dict[str, Tensor] | None = None,
-                min_width: int | None = None) -> dict[str, tuple[Tensor, Tensor]]:
+                min_width: int | None = None,
+                auto_scale: bool = False) -> dict[str, tuple[Tensor, Tensor]]:
         """Eval mode, no grad: side view → (disparity px, log σ), each (B, 1, H, W), for every
         side view in ``images`` (any H, W: padded and cropped back). guides: view → (B, 2, H,
         W) hints (online/guide.py; used by guided nets when ``cfg.guide``), None = none.
-        min_width: upsample narrower images first (:func:`online.network.match_many`)."""
+        min_width: upsample narrower images first (:func:`online.network.match_many`).
+        auto_scale: (without ``min_width``) at the scale the scene's disparities suit the net
+        (:func:`online.network.match_auto`)."""
         self.net.eval()
         imgs = {v: t.to(self.device).float().contiguous() for v, t in images.items()}
         views = [v for v in imgs if v != "center"]
@@ -357,9 +360,12 @@ class Trainer:
             guides = {v: g.to(self.device).float() for v, g in guides.items()}
         else:
             guides = None
+        sides = {v: imgs[v] for v in views}
         with self._autocast():
-            out = match_many(self.net, imgs["center"], {v: imgs[v] for v in views}, guides,
-                             min_width=min_width)
+            if auto_scale and min_width is None:
+                out, _ = match_auto(self.net, imgs["center"], sides, guides)
+            else:
+                out = match_many(self.net, imgs["center"], sides, guides, min_width=min_width)
         return {v: (d.float(), s.float()) for v, (d, s) in out.items()}
 
     @torch.no_grad()
