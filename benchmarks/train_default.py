@@ -184,6 +184,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--hours", type=float, default=None, help="stop after this wall time")
     ap.add_argument("--stage2-at", type=int, default=3000, help="first step of the 640×480 stage")
     ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--crop", type=int, nargs=2, default=[160, 320], metavar=("H", "W"),
+                    help="stage-2 crop, px (real sets smaller than it are left out): a larger "
+                         "crop trains the net on more context per step, at its cost")
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--lr-min", type=float, default=5e-5)
     ap.add_argument("--w-proxy", type=float, default=LossConfig.w_proxy)
@@ -248,7 +251,7 @@ def main(argv=None) -> int:
         print("WARNING --read-eval-data: training on the evaluation-only shared Middlebury "
               "scenes; this run's held-out figures on them are contaminated", flush=True)
     pairs, multi = split_by_views(
-        real_pairs(args.real_dir, args.real_width, (160, 320)) if args.real_dir else [])
+        real_pairs(args.real_dir, args.real_width, tuple(args.crop)) if args.real_dir else [])
     three = real1 + real2 + multi  # the real three-view scenes, drawn apart from the pairs
     if args.real_dir:
         print(f"real pairs: {len(pairs)} scene(s), three-view sets: {len(multi)} scene(s) from "
@@ -278,7 +281,8 @@ def main(argv=None) -> int:
                                    cache=cache, **WIDE_SIM)
                       + real1 + real2)
             print(f"stage 2: {len(stage2)} scenes", flush=True)
-        scenes, crop = (stage1, (128, 256)) if step < args.stage2_at else (stage2, (160, 320))
+        scenes, crop = ((stage1, (128, 256)) if step < args.stage2_at
+                        else (stage2, tuple(args.crop)))
         if (step >= max(args.stage2_at, args.real_from) and (three or pairs)
                 and rng.random() < args.real_fraction):
             # pairs and triplets never share a batch (a batch has one set of views); each

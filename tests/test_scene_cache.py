@@ -1,5 +1,6 @@
-"""benchmarks/scene_cache.py: a restart reads the scenes it rendered before, bit for bit; a code
-change, a half-written list (kill -9) or a full disk never serves or loses scenes."""
+"""train_default's scenes. benchmarks/scene_cache.py: a restart reads the scenes it rendered
+before, bit for bit; a code change, a half-written list (kill -9) or a full disk never serves or
+loses scenes. ``--crop``: the real sets a larger stage-2 crop cannot draw from are left out."""
 
 from __future__ import annotations
 
@@ -92,3 +93,22 @@ def test_a_full_disk_keeps_the_scenes_and_stores_nothing(tmp_path, monkeypatch, 
     assert len(scenes) == 1 and scenes[0].proxy.shape == (120, 160)
     assert list(tmp_path.iterdir()) == []  # no half list left behind
     assert "scene cache: could not store" in capsys.readouterr().out
+
+
+def test_the_stage2_crop_leaves_out_real_sets_smaller_than_it(tmp_path):
+    import cv2
+
+    rng = np.random.default_rng(0)
+    for name, (h, w) in {"tall": (300, 640), "short": (200, 640)}.items():
+        d = tmp_path / name
+        d.mkdir()
+        img = (rng.random((h, w + 8, 3)) * 255).astype(np.uint8)
+        cv2.imwrite(str(d / "left.png"), img[:, 8:])
+        cv2.imwrite(str(d / "right.png"), img[:, :-8])  # 8 px of disparity everywhere
+    args = train_default.parser().parse_args(["--out", str(tmp_path / "run")])
+    assert tuple(args.crop) == (160, 320)  # the shipped weights' crop
+    both = train_default.real_pairs([str(tmp_path)], [640], tuple(args.crop))
+    assert sorted(s.name.split("-")[2] for s in both) == ["short", "tall"]
+    args = train_default.parser().parse_args(["--out", str(tmp_path / "run"), "--crop", "256", "512"])
+    tall = train_default.real_pairs([str(tmp_path)], [640], tuple(args.crop))
+    assert [s.name.split("-")[2] for s in tall] == ["tall"]
