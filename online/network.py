@@ -602,7 +602,11 @@ def match_auto(net: nn.Module, center: Tensor, sides: dict[str, Tensor],
     estimate decides, no label): images whose disparities would fill little of the net's
     range are upsampled ×f first (:func:`auto_scale_factor`) and the maps brought back. A
     small-baseline or low-resolution set (disparities of a few px) otherwise falls between the
-    coarse cost volume's 4-px slices. Returns (the maps as :func:`match_many`'s, f)."""
+    coarse cost volume's 4-px slices. Returns (the maps as :func:`match_many`'s, f).
+
+    No command uses it: on the held-out Middlebury triplets it doubled the shipped weights'
+    unguided Bad-2 (2.14 → 4.27 %, docs/RESULTS.md §0e) — upsampled, their large low-texture
+    planes outgrow the net's receptive field; the sim, textured everywhere, cannot show that."""
     first = match_many(net, center, sides, guides)
     f = auto_scale_factor(first, center.shape[-1], net.preset.max_disp)
     if f == 1:
