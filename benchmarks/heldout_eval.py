@@ -156,17 +156,17 @@ def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path],
     """Every method of the module docstring on ``scenes`` (with ground truth); ``weights``:
     label → checkpoint, each scored unguided (``<label>``) and guided (``<label>_guided``, when
     the net has a guided stage); the labels in ``auto`` at the scale each scene's disparities
-    suit the net (online/network.py ``match_auto``). Returns per-method per-scene rows and means, the hint's density
-    and the share of ground-truth pixels in its holes."""
+    suit the net (online/network.py ``match_auto``). Returns per-method per-scene rows and
+    means, the hint's density and the share of ground-truth pixels in its holes."""
     t0 = time.monotonic()
     hints = proxied(scenes, GUIDE_PROXY)  # ground truth removed: the hint never sees it
     preds: dict[str, list[np.ndarray]] = {
         "sgbm": [sgbm_predict(mv) for mv in scenes],
         "proxy_fill": [fill_holes(h.proxy, h.keep) for h in hints],
     }
+    three = all("left" in mv.images for mv in scenes)
     for label, path in weights.items():
         tr = trainer_from(Path(path), 0.0, 1e-4)  # inference only: lr unused
-        three = all("left" in mv.images for mv in scenes)
         runs = {label: None}
         if tr.guided:
             runs[f"{label}_guided"] = hints

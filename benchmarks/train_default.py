@@ -66,6 +66,8 @@ def sim_scenes(n: int, width: int, height: int, focal: float, seed: int,
     """``n`` scenes of the sim (``hard``: its realism knob at 1), each with its proxy; read
     from the disk cache ``cache`` (benchmarks/scene_cache.py) when they are there."""
     params = dict(n=n, width=width, height=height, focal=focal, seed=seed, hard=hard, **sim_kw)
+    if cache is None:  # no cache: no need to read and hash the renderer's sources
+        return _render_sim(**params)
     digest = source_digest(extra=inspect.getsource(scene_from_multiview)
                            + inspect.getsource(_render_sim))
     return cached_scenes(cache, params, lambda: _render_sim(**params), digest)
