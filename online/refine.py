@@ -72,6 +72,9 @@ class RefineStage(nn.Module):
     IN_CHANNELS = 11
     GUIDE_CHANNELS = 2
     hole_fill = False  # holes from the row fill (GuideStage's switch); unguided stages: never
+    #: cap a hole with no valid hint on one side of its row (the image-border strip) as well;
+    #: False caps interior holes only (benchmarks/guided_bound.py measures both; RESULTS §0f)
+    cap_border_holes = True
 
     def __init__(self, ch: int, dilations: tuple[int, ...], log_sigma_limit: float,
                  guided: bool = False, anchor_sigma: float = 0.0,
@@ -120,7 +123,8 @@ class RefineStage(nn.Module):
                 moved = (guide[:, :1] - disp) * valid
             if self.hole_cap_px is not None:
                 # a hole is no nearer than its row's background (see background_fill)
-                cap = background_fill(guide[:, :1], valid > 0.5) + self.hole_cap_px
+                cap = background_fill(guide[:, :1], valid > 0.5,
+                                      both_sides=not self.cap_border_holes) + self.hole_cap_px
                 disp = torch.where(valid > 0.5, disp, torch.minimum(disp, cap))
             disp = disp + moved
         warped = sample_shifted(right, -disp)
@@ -158,11 +162,12 @@ def anchor_offset(moved: Tensor, valid: Tensor, sigma: float, min_density: float
     return torch.where(den > min_density, num / den.clamp_min(1e-6), torch.zeros_like(num))
 
 
-def background_fill(values: Tensor, valid: Tensor) -> Tensor:
+def background_fill(values: Tensor, valid: Tensor, both_sides: bool = False) -> Tensor:
     """(B, 1, H, W): at each pixel the smaller of the nearest valid values to its left and to
     its right on its row (``online.sgbm.fill_invalid``'s background fill, as the KITTI devkit
     fills sparse maps), the value itself where valid, +inf where the row has none on either
-    side. values: (B, 1, H, W) px; valid: (B, 1, H, W) bool. No gradient.
+    side (``both_sides``: +inf where it has none on one side, a hole open to the image's
+    border). values: (B, 1, H, W) px; valid: (B, 1, H, W) bool. No gradient.
 
     Why the guided stage caps its holes with it: most holes of the proxy at a depth edge are
     occlusions — background hidden in a side view — and the net's map, blurred across the
@@ -180,6 +185,9 @@ def background_fill(values: Tensor, valid: Tensor) -> Tensor:
 
     left = nearest(values, valid, cols)
     right = nearest(values.flip(-1), valid.flip(-1), cols).flip(-1)
+    if both_sides:
+        open_end = torch.isinf(left) | torch.isinf(right)
+        return torch.where(open_end, torch.full_like(left, float("inf")), torch.minimum(left, right))
     return torch.minimum(left, right)
 
 

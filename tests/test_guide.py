@@ -247,6 +247,34 @@ def test_the_guided_stage_keeps_the_foreground_out_of_an_occlusion_hole():
     assert torch.equal(d[~hole], truth[~hole])  # the hint where it is valid
 
 
+def test_a_hole_open_to_the_image_border_goes_uncapped_only_when_asked():
+    # the left-border strip that the right view cannot see (no hint to its left on the row)
+    # and an interior hole, the net's map at 20 px in both, the hint at 5 px around them
+    from online.refine import GuideStage, background_fill
+
+    h, w = 8, 48
+    valid = torch.ones(1, 1, h, w)
+    valid[..., :10] = 0.0  # open to the border
+    valid[..., 25:32] = 0.0  # interior
+    hint = torch.cat([torch.full((1, 1, h, w), 5.0) * valid, valid], 1)
+    net = torch.where(valid > 0.5, 5.0, 20.0)  # agrees with the hint: nothing to re-anchor
+    ok = valid > 0.5
+    both = background_fill(hint[:, :1], ok, both_sides=True)
+    assert torch.isinf(both[..., :10]).all() and torch.equal(both[..., 25:32],
+                                                              torch.full((1, 1, h, 7), 5.0))
+    assert torch.equal(background_fill(hint[:, :1], ok)[..., :10], torch.full((1, 1, h, 10), 5.0))
+    stage = GuideStage(8, (1, 2), 4.0).eval()
+    c = torch.rand(1, 3, h, w)
+    with torch.no_grad():
+        capped, _ = stage(net, torch.zeros_like(net), c, c, hint)
+        stage.cap_border_holes = False
+        opened, _ = stage(net, torch.zeros_like(net), c, c, hint)
+    cap = 5.0 + stage.hole_cap_px
+    assert (capped[..., :10] <= cap + 1e-5).all() and (opened[..., :10] > cap + 5).all()
+    assert (opened[..., 25:32] <= cap + 1e-5).all()  # interior holes stay capped
+    assert torch.equal(opened[..., 10:25], capped[..., 10:25])  # the hint where valid
+
+
 def test_guide_only_training_moves_the_guided_stage_alone():
     torch.manual_seed(0)
     t = Trainer(TrainConfig(preset="small", max_disp=16, batch=1, crop=(32, 64),
