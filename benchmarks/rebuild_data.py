@@ -10,10 +10,13 @@ that holds the commit), so a new machine is one command away from a run or a sco
 
 Layout under ``--out`` (what ``train_default --real-dir`` and ``$RIGD_EVAL_DATA`` read):
 ``train_real/<source>/<pair>/{left,right}.<ext>`` (original bytes), ``train_multi/hci4d/
-<scene>_row<r>/{left,center,right}.png`` (three views of a light-field row, shifted by whole
-pixels so every disparity is positive: new PNGs), ``eval/...`` (original bytes, the layout of
+<scene>_row<r>/{left,center,right}.ppm`` (three views of a light-field row, shifted by whole
+pixels so every disparity is positive: new files, binary PPM so that their bytes do not depend
+on a PNG encoder's version), ``eval/...`` (original bytes, the layout of
 capture.datasets). Each part gets ``MANIFEST.md`` (source, commit, path of every file) and
-``sha256sums.txt``. The Middlebury 2005 / 2006 scenes are in no list (reserved for independent
+``sha256sums.txt``, checked against the list committed in ``benchmarks/data_sha256/<part>.txt``
+(the rebuild of 2026-12-22): a file that differs, is missing or is new stops the rebuild with
+its name (``--write-checksums`` records a deliberate change of a list). The Middlebury 2005 / 2006 scenes are in no list (reserved for independent
 evaluation), nor is any copy of a held-out frame.
 
 A mirror folder is found as ``<mirrors>/<owner>+<name>/repo`` (or ``.../repo/.git``), the
@@ -31,6 +34,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+CHECKSUMS = Path(__file__).resolve().parent / "data_sha256"
 
 
 class RebuildError(RuntimeError):
@@ -249,6 +254,13 @@ def shift_views(views: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
             "right": views["right"][:, 2 * k:]}
 
 
+def ppm_bytes(bgr: np.ndarray) -> bytes:
+    """A (H, W, 3) uint8 BGR image (OpenCV's order) as binary PPM (P6, RGB): the same bytes
+    for the same pixels on every machine."""
+    h, w = bgr.shape[:2]
+    return f"P6\n{w} {h}\n255\n".encode() + np.ascontiguousarray(bgr[..., ::-1]).tobytes()
+
+
 def _write(path: Path, data: bytes) -> str:
     """Writes ``data`` to ``path`` atomically (unless it is there already); its sha256."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -259,12 +271,30 @@ def _write(path: Path, data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def _sums_text(sums: dict[str, str]) -> str:
+    return "".join(f"{h}  {p}\n" for p, h in sorted(sums.items()))
+
+
+def check_sums(part: str, sums: dict[str, str], checksums: Path | None = None) -> None:
+    """Raises :class:`RebuildError` naming the first file of ``part`` whose sha256 differs from
+    the committed list (``checksums``/<part>.txt; none there: nothing to check)."""
+    listed = (checksums or CHECKSUMS) / f"{part}.txt"
+    if not listed.is_file():
+        return
+    want = dict(reversed(line.split(None, 1)) for line in listed.read_text().splitlines() if line)
+    for rel in sorted(set(want) | set(sums)):
+        if want.get(rel) != sums.get(rel):
+            what = ("is missing" if rel not in sums else "is not in the list" if rel not in want
+                    else "differs from the listed bytes")
+            raise RebuildError(f"{part}/{rel} {what} ({listed}); check the mirror's commit, or "
+                               f"record a deliberate change with --write-checksums")
+
+
 def _finish(root: Path, title: str, lines: list[str], sums: dict[str, str]) -> None:
     text = "\n".join([f"# {title}", "", "Written by `python -m benchmarks.rebuild_data`; "
                       "never in the rigd repository.", "", *lines, ""])
     _write(root / "MANIFEST.md", text.encode())
-    _write(root / "sha256sums.txt",
-           "".join(f"{h}  {p}\n" for p, h in sorted(sums.items())).encode())
+    _write(root / "sha256sums.txt", _sums_text(sums).encode())
 
 
 def rebuild_pairs(mirrors: Path, out: Path) -> int:
@@ -302,8 +332,7 @@ def rebuild_multi(mirrors: Path, out: Path) -> int:
                  for v, c in zip(("left", "center", "right"), cams, strict=True)}
         name = f"hci4d/{lf.scene}_row{lf.row}"
         for v, img in shift_views(views, lf.shift).items():
-            png = cv2.imencode(".png", img)[1]
-            sums[f"{name}/{v}.png"] = _write(root / name / f"{v}.png", png.tobytes())
+            sums[f"{name}/{v}.ppm"] = _write(root / name / f"{v}.ppm", ppm_bytes(img))
         lines.append(f"| {name} | {lf.folder} @ {lf.commit} | {cams} | {lf.shift} |")
     _finish(root, "Collinear three-view sets (self-supervised training)", lines, sums)
     return len(HCI_ROWS)
@@ -332,11 +361,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("/root/rigd_data"))
     ap.add_argument("--part", choices=sorted(PARTS), action="append",
                     help="rebuild only this part (repeatable; default: all three)")
+    ap.add_argument("--write-checksums", action="store_true",
+                    help=f"write each part's sha256 list to {CHECKSUMS} instead of checking it")
     args = ap.parse_args(argv)
     try:
         for part in args.part or list(PARTS):
             n = PARTS[part](args.mirrors, args.out)
-            print(f"{part}: {n} written under {args.out / part}", flush=True)
+            sums = dict(reversed(line.split(None, 1)) for line in
+                        (args.out / part / "sha256sums.txt").read_text().splitlines() if line)
+            if args.write_checksums:
+                CHECKSUMS.mkdir(exist_ok=True)
+                (CHECKSUMS / f"{part}.txt").write_text(_sums_text(sums))
+            else:
+                check_sums(part, sums)
+            print(f"{part}: {n} written under {args.out / part}, checksums "
+                  f"{'written' if args.write_checksums else 'checked'}", flush=True)
     except RebuildError as e:
         print(f"rebuild_data: {e}", file=sys.stderr)
         return 2

@@ -96,6 +96,7 @@ def test_rebuild_writes_original_bytes_with_a_manifest_and_checksums(mirror, tmp
     mirrors, commit, files = mirror
     monkeypatch.setattr(rd, "EVAL_FILES", (rd.EvalFile("set/x/im0.png", "owner/pairs", commit,
                                                        "a/left.png"),))
+    monkeypatch.setattr(rd, "CHECKSUMS", tmp_path / "no-lists")  # nothing to check against
     out = tmp_path / "data"
     assert rd.main(["--mirrors", str(mirrors), "--out", str(out), "--part", "eval"]) == 0
     written = out / "eval" / "set" / "x" / "im0.png"
@@ -127,3 +128,30 @@ def test_no_list_names_a_reserved_or_held_out_scene() -> None:
     # the held-out sets come only from the eval list, and no training pair is one of them
     train = {(s.repo, pair.left) for s in rd.SOURCES for pair in s.pairs}
     assert not train & {(f.repo, f.path) for f in rd.EVAL_FILES}
+
+
+def test_a_rebuilt_file_that_differs_from_the_committed_list_stops_the_rebuild(mirror, tmp_path,
+                                                                               monkeypatch) -> None:
+    mirrors, commit, files = mirror
+    monkeypatch.setattr(rd, "EVAL_FILES", (rd.EvalFile("set/im0.png", "owner/pairs", commit,
+                                                       "a/left.png"),))
+    monkeypatch.setattr(rd, "CHECKSUMS", tmp_path / "lists")
+    out = ["--mirrors", str(mirrors), "--out", str(tmp_path / "data"), "--part", "eval"]
+    assert rd.main([*out, "--write-checksums"]) == 0
+    assert rd.main(out) == 0  # the same bytes again: checked, fine
+    # the list says other bytes (another commit, a corrupted mirror): named, non-zero
+    listed = tmp_path / "lists" / "eval.txt"
+    listed.write_text(listed.read_text().replace(listed.read_text()[:8], "00000000"))
+    with pytest.raises(rd.RebuildError, match="eval/set/im0.png differs"):
+        rd.check_sums("eval", {"set/im0.png": hashlib.sha256(files["a/left.png"]).hexdigest()},
+                      tmp_path / "lists")
+    assert rd.main(out) == 2
+    with pytest.raises(rd.RebuildError, match="is missing"):
+        rd.check_sums("eval", {}, tmp_path / "lists")
+
+
+def test_ppm_bytes_decode_to_the_same_pixels() -> None:
+    img = np.random.default_rng(2).integers(0, 255, (7, 11, 3), dtype=np.uint8)
+    data = rd.ppm_bytes(img)
+    assert data.startswith(b"P6\n11 7\n255\n")
+    assert np.array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), img)
