@@ -333,6 +333,9 @@ def rebuild_multi(mirrors: Path, out: Path) -> int:
         name = f"hci4d/{lf.scene}_row{lf.row}"
         for v, img in shift_views(views, lf.shift).items():
             sums[f"{name}/{v}.ppm"] = _write(root / name / f"{v}.ppm", ppm_bytes(img))
+            for old in (root / name).glob(f"{v}.*"):
+                if old.suffix != ".ppm":  # an older build's file would be read first (.png)
+                    old.unlink()
         lines.append(f"| {name} | {lf.folder} @ {lf.commit} | {cams} | {lf.shift} |")
     _finish(root, "Collinear three-view sets (self-supervised training)", lines, sums)
     return len(HCI_ROWS)

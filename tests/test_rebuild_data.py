@@ -155,3 +155,36 @@ def test_ppm_bytes_decode_to_the_same_pixels() -> None:
     data = rd.ppm_bytes(img)
     assert data.startswith(b"P6\n11 7\n255\n")
     assert np.array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), img)
+
+
+def test_a_light_field_row_becomes_a_three_view_set_with_positive_disparities(tmp_path,
+                                                                                monkeypatch) -> None:
+    # views 0 / 4 / 8 of row 0: a texture seen 3 px further left from each step to the right
+    # (center→right disparity −3, which a matcher with d ≥ 0 cannot answer); k = 5 makes it +2
+    from capture.datasets import load_pair
+
+    rng = np.random.default_rng(3)
+    tex = (rng.random((40, 140, 3)) * 255).astype(np.uint8)
+    repo = tmp_path / "mirrors" / "lf+scene" / "repo"
+    (repo / "s").mkdir(parents=True)
+    for cam, x0 in ((0, 6), (4, 3), (8, 0)):  # left / center / right
+        (repo / "s" / f"input_Cam{cam:03d}.png").write_bytes(_png(tex[:, x0:x0 + 120]))
+    _git(repo, "init", "-q")
+    _git(repo, "add", ".")
+    _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "lf")
+    commit = _git(repo, "rev-parse", "HEAD")
+    monkeypatch.setattr(rd, "EPINET", "lf/scene")
+    monkeypatch.setattr(rd, "HCI_ROWS", (rd.LightFieldRow("scene", "s", commit, 0, 5),))
+    monkeypatch.setattr(rd, "CHECKSUMS", tmp_path / "no-lists")
+    out = tmp_path / "data"
+    stale = out / "train_multi" / "hci4d" / "scene_row0" / "center.png"  # an older build's
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(_png(tex))
+    assert rd.main(["--mirrors", str(tmp_path / "mirrors"), "--out", str(out), "--part",
+                    "train_multi"]) == 0
+    assert not stale.exists()
+    mv = load_pair(stale.parent)
+    c, r, le = (mv.images[v] for v in ("center", "right", "left"))
+    assert c.shape[1] == 120 - 2 * 5
+    d = 2  # −3 + 5: right(x − d) = center(x), left(x + d) = center(x)
+    assert np.array_equal(c[:, d:], r[:, :-d]) and np.array_equal(c[:, :-d], le[:, d:])
