@@ -35,6 +35,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rig.atomic import atomic_write
+
 CHECKSUMS = Path(__file__).resolve().parent / "data_sha256"
 
 
@@ -265,9 +267,7 @@ def _write(path: Path, data: bytes) -> str:
     """Writes ``data`` to ``path`` atomically (unless it is there already); its sha256."""
     path.parent.mkdir(parents=True, exist_ok=True)
     if not (path.is_file() and path.read_bytes() == data):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)
+        atomic_write(path, data)
     return hashlib.sha256(data).hexdigest()
 
 
@@ -297,8 +297,9 @@ def _finish(root: Path, title: str, lines: list[str], sums: dict[str, str]) -> N
     _write(root / "sha256sums.txt", _sums_text(sums).encode())
 
 
-def rebuild_pairs(mirrors: Path, out: Path) -> int:
-    """``out/train_real``: every :data:`SOURCES` pair and the RC-Cube scenes; the pair count."""
+def rebuild_pairs(mirrors: Path, out: Path) -> tuple[int, dict[str, str]]:
+    """``out/train_real``: every :data:`SOURCES` pair and the RC-Cube scenes; (the pair count,
+    each file's sha256 by its path under the part)."""
     root = out / "train_real"
     sums: dict[str, str] = {}
     lines = ["| folder | what | repository @ commit | pairs |", "| --- | --- | --- | --- |"]
@@ -315,11 +316,12 @@ def rebuild_pairs(mirrors: Path, out: Path) -> int:
         lines.append(f"| {src.folder} | {src.what} | {src.repo} @ {src.commit} | "
                      f"{len(src.pairs)}: {names} |")
     _finish(root, "Real rectified pairs (self-supervised training)", lines, sums)
-    return sum(len(s.pairs) for s in sources)
+    return sum(len(s.pairs) for s in sources), sums
 
 
-def rebuild_multi(mirrors: Path, out: Path) -> int:
-    """``out/train_multi/hci4d``: the :data:`HCI_ROWS` three-view sets; their count."""
+def rebuild_multi(mirrors: Path, out: Path) -> tuple[int, dict[str, str]]:
+    """``out/train_multi/hci4d``: the :data:`HCI_ROWS` three-view sets; (their count, the
+    sha256s)."""
     root = out / "train_multi"
     git = mirror_dir(mirrors, EPINET)
     sums: dict[str, str] = {}
@@ -338,11 +340,12 @@ def rebuild_multi(mirrors: Path, out: Path) -> int:
                     old.unlink()
         lines.append(f"| {name} | {lf.folder} @ {lf.commit} | {cams} | {lf.shift} |")
     _finish(root, "Collinear three-view sets (self-supervised training)", lines, sums)
-    return len(HCI_ROWS)
+    return len(HCI_ROWS), sums
 
 
-def rebuild_eval(mirrors: Path, out: Path) -> int:
-    """``out/eval``: the held-out frames of :data:`EVAL_FILES`, original bytes; their count."""
+def rebuild_eval(mirrors: Path, out: Path) -> tuple[int, dict[str, str]]:
+    """``out/eval``: the held-out frames of :data:`EVAL_FILES`, original bytes; (their count,
+    the sha256s)."""
     root = out / "eval"
     sums: dict[str, str] = {}
     lines = ["| file | repository @ commit : path |", "| --- | --- |"]
@@ -351,7 +354,7 @@ def rebuild_eval(mirrors: Path, out: Path) -> int:
         lines.append(f"| {f.dest} | {f.repo} @ {f.commit} : {f.path} |")
     _finish(root, "Held-out sets (RIGD_EVAL_DATA; evaluation only, no training run reads them)",
             lines, sums)
-    return len(EVAL_FILES)
+    return len(EVAL_FILES), sums
 
 
 PARTS = {"train_real": rebuild_pairs, "train_multi": rebuild_multi, "eval": rebuild_eval}
@@ -369,9 +372,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         for part in args.part or list(PARTS):
-            n = PARTS[part](args.mirrors, args.out)
-            sums = dict(reversed(line.split(None, 1)) for line in
-                        (args.out / part / "sha256sums.txt").read_text().splitlines() if line)
+            n, sums = PARTS[part](args.mirrors, args.out)
             if args.write_checksums:
                 CHECKSUMS.mkdir(exist_ok=True)
                 (CHECKSUMS / f"{part}.txt").write_text(_sums_text(sums))

@@ -108,7 +108,7 @@ def test_rebuild_writes_original_bytes_with_a_manifest_and_checksums(mirror, tmp
     mtime = written.stat().st_mtime_ns
     assert rd.main(["--mirrors", str(mirrors), "--out", str(out), "--part", "eval"]) == 0
     assert written.stat().st_mtime_ns == mtime
-    assert not list(out.rglob("*.tmp"))
+    assert not list(out.rglob("*.tmp*"))
 
 
 def test_a_missing_mirror_is_one_line_that_says_what_to_fetch(tmp_path, capsys) -> None:
