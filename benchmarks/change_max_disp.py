@@ -13,8 +13,6 @@ would not fit). Used by the default weights' curriculum (online/weights/README.m
 from __future__ import annotations
 
 import argparse
-import os
-from pathlib import Path
 
 import torch
 
@@ -44,14 +42,9 @@ def change_max_disp(src, dst, max_disp: int, seed: int = 0, optimizer: bool = Tr
     extra = dict(payload.get("extra", {}))
     extra["max_disp_changed_from"] = payload["preset_fields"].get("max_disp")
     extra["reinitialised"] = reinit
-    save_checkpoint(dst, trainer, extra=extra)
     if not optimizer:
-        payload = torch.load(dst, map_location="cpu", weights_only=True)
-        payload["trainer"].pop("optimizer", None)
-        payload["extra"]["note"] = "no optimizer state: a run starting here uses its own lr"
-        tmp = Path(dst).with_name(f".{Path(dst).name}.tmp-{os.getpid()}")
-        torch.save(payload, tmp)
-        os.replace(tmp, dst)
+        extra["note"] = "no optimizer state: a run starting here uses its own lr"
+    save_checkpoint(dst, trainer, extra=extra, optimizer=optimizer)
     return reinit
 
 

@@ -35,12 +35,14 @@ import torch
 from benchmarks.common import evaluation_thumbnails, is_evaluation_image, shared_data_dir
 from benchmarks.scene_cache import cached_scenes, source_digest
 from online.adapt import ProxiedScene, sample_batch
-from online.checkpoint import load_checkpoint, save_checkpoint
+from online.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from online.ema import WeightEma
 from online.guide import GUIDE_PROXY, map_guides
 from online.metrics import disparity_metrics
 from online.multiscopic import LossConfig
 from online.proxy import ProxyConfig, proxy_stats
 from online.trainer import TrainConfig, Trainer
+from rig.errors import DataError
 from rig.malloc import keep_freed_memory
 
 
@@ -176,6 +178,36 @@ def lr_at(step: int, total: int, lr: float, lr_min: float, warmup: int = 200) ->
     return lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * t))
 
 
+def start_ema(trainer: Trainer, out: Path, decay: float, resume: bool) -> WeightEma | None:
+    """The run's weight EMA (online/ema.py), or None at ``decay`` 0. A resumed run continues
+    the EMA saved in ``out/ema_last.pt``; otherwise it starts at the current weights (the
+    ``--init`` weights of a leg)."""
+    if decay <= 0.0:
+        return None
+    ema = WeightEma(trainer.net, decay)
+    saved = out / "ema_last.pt"
+    if resume and saved.exists():
+        payload = read_checkpoint(saved)
+        if int(payload["trainer"].get("step", -1)) != trainer.step_count:
+            raise DataError(f"{saved}: EMA at step {payload['trainer'].get('step')} but "
+                            f"last.pt at {trainer.step_count}: move ema_last.pt aside to restart the "
+                            "EMA at last.pt's weights, then resume")
+        ema.load_shadow(payload["trainer"]["model"], payload["extra"].get("ema_updates", 0))
+        print(f"EMA resumed from {saved} ({ema.updates} updates)", flush=True)
+    return ema
+
+
+def save_run(out: Path, trainer: Trainer, ema: WeightEma | None, name: str = "last.pt") -> None:
+    """Write ``out/name`` (the trainer, with Adam) and, with an EMA, ``out/ema_name`` (the
+    averaged weights, no optimizer), the EMA first: a run killed between the two resumes with
+    last.pt one checkpoint behind the EMA, which ``start_ema`` refuses by name rather than
+    silently averaging from the wrong step."""
+    if ema is not None:
+        save_checkpoint(out / f"ema_{name}", trainer, model=ema.shadow,
+                        extra={"ema_decay": ema.decay, "ema_updates": ema.updates})
+    save_checkpoint(out / name, trainer)
+
+
 def parser() -> argparse.ArgumentParser:
     """The command line (benchmarks/train_default_gpu.sh passes its flags here too)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -192,6 +224,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--lr-min", type=float, default=5e-5)
     ap.add_argument("--w-proxy", type=float, default=LossConfig.w_proxy)
+    ap.add_argument("--w-smooth", type=float, default=LossConfig.w_smooth,
+                    help="λ4, the edge-aware smoothness weight (the paper's 0.03)")
     ap.add_argument("--full-res-from", type=int, default=1500)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu",
@@ -200,6 +234,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint-every", type=int, default=100)
     ap.add_argument("--eval-every", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ema-decay", type=float, default=0.0,
+                    help="also keep an EMA of the weights (e.g. 0.998; 0 = off), saved as "
+                         "OUT/ema_last.pt and OUT/ema_step_N.pt beside the raw checkpoints")
     ap.add_argument("--real-fraction", type=float, default=0.0,
                     help="share of stage-2 batches drawn from the real triplets alone (their "
                          "ground truth unused); 0 = sampled with the sim scenes by count")
@@ -237,7 +274,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    loss = LossConfig(w_proxy=args.w_proxy, full_res_from_step=args.full_res_from)
+    loss = LossConfig(w_proxy=args.w_proxy, w_smooth=args.w_smooth,
+                      full_res_from_step=args.full_res_from)
     cfg = TrainConfig(preset="small", lr=args.lr, batch=args.batch, loss=loss,
                       trainable=args.train_only, guide_train=args.train_only != "all")
     trainer = Trainer(cfg, device=args.device)
@@ -246,6 +284,7 @@ def main(argv=None) -> int:
     elif args.init:
         load_checkpoint(Path(args.init), trainer)
     print(f"start at step {trainer.step_count}", flush=True)
+    ema = start_ema(trainer, out, args.ema_decay, args.resume)
 
     t0 = time.monotonic()
     real1, real2 = real_triplets(1, args.read_eval_data), real_triplets(2, args.read_eval_data)
@@ -295,6 +334,8 @@ def main(argv=None) -> int:
             g["lr"] = lr
         t = time.monotonic()
         terms = trainer.step(sample_batch(scenes, args.batch, crop, rng))
+        if ema is not None:
+            ema.update(trainer.net)
         rec = {"step": trainer.step_count, "lr": lr, "dt": time.monotonic() - t, **terms}
         if trainer.step_count % args.eval_every == 0:
             rec["val_sim"] = validate(trainer, val_sim)
@@ -312,10 +353,10 @@ def main(argv=None) -> int:
         log.write(json.dumps(rec) + "\n")
         log.flush()
         if trainer.step_count % args.checkpoint_every == 0:
-            save_checkpoint(out / "last.pt", trainer)
+            save_run(out, trainer, ema)
         if trainer.step_count % 500 == 0:
-            save_checkpoint(out / f"step_{trainer.step_count}.pt", trainer)
-    save_checkpoint(out / "last.pt", trainer)
+            save_run(out, trainer, ema, f"step_{trainer.step_count}.pt")
+    save_run(out, trainer, ema)
     print(f"saved {out / 'last.pt'} at step {trainer.step_count}", flush=True)
     return 0
 

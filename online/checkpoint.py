@@ -26,18 +26,29 @@ VERSION = 1
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "small.pt"
 
 
-def save_checkpoint(path, trainer, extra: dict | None = None) -> None:
+def save_checkpoint(path, trainer, extra: dict | None = None, *, model: dict | None = None,
+                    optimizer: bool = True) -> None:
     """Write ``trainer``'s weights, optimizer, step and config to ``path`` atomically: a
-    temporary file in the same folder, fsync, rename, fsync of the folder."""
+    temporary file in the same folder, fsync, rename, fsync of the folder.
+
+    ``model``: write this network state instead of the trainer's own (a weight average,
+    online/ema.py); such a file never carries the optimizer, whose moments belong to the
+    trainer's weights. ``optimizer=False`` leaves Adam's state out (shipped weights: its saved
+    param groups carry a learning rate that would override the lr of a run that loads them)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    state = trainer.state_dict()
+    if model is not None:
+        state["model"] = model
+    if model is not None or not optimizer:
+        state.pop("optimizer", None)
     payload = {
         "format": FORMAT,
         "version": VERSION,
         "preset": trainer.net.preset.name,
         "preset_fields": asdict(trainer.net.preset),
         "config": trainer.cfg.to_dict(),
-        "trainer": trainer.state_dict(),
+        "trainer": state,
         "extra": dict(extra or {}),
     }
     atomic_write(path, lambda f: torch.save(payload, f))
