@@ -31,7 +31,7 @@ import torch
 
 from benchmarks.common import report
 from benchmarks.depth_results import net_predict
-from benchmarks.heldout_eval import GUIDE_PROXY, fill_holes, heldout_sets, proxied, trainer_from
+from benchmarks.heldout_eval import GUIDE_PROXY, fill_holes, proxied, require_sets, trainer_from
 from online.checkpoint import DEFAULT_WEIGHTS
 
 
@@ -69,10 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="two scenes per set")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    sets = heldout_sets(args.quick)
-    if not sets:
-        raise SystemExit("guided_bound: no held-out set found: expected ../shared/data (or "
-                         "$RIGD_DATA) and/or $RIGD_EVAL_DATA; see docs/RESULTS.md §0")
+    sets = require_sets("guided_bound", args.quick)
     tr = trainer_from(Path(args.checkpoint), 0.0, 1e-4)  # inference only
     if not tr.guided:
         raise SystemExit(f"guided_bound: {args.checkpoint} has no guided stage")

@@ -121,6 +121,16 @@ def heldout_sets(quick: bool = False, scale: float = 1.0) -> list[tuple[str, lis
     return [s for s in sets if s is not None and s[1]]
 
 
+def require_sets(prog: str, quick: bool = False,
+                 scale: float = 1.0) -> list[tuple[str, list[Multiview]]]:
+    """:func:`heldout_sets`, or exit with one line naming where the data is looked for."""
+    sets = heldout_sets(quick, scale)
+    if not sets:
+        raise SystemExit(f"{prog}: no held-out set found: expected ../shared/data (or "
+                         "$RIGD_DATA) and/or $RIGD_EVAL_DATA; see docs/RESULTS.md §0")
+    return sets
+
+
 # ------------------------------------------------------------------------------- scoring
 
 def _masks(mv: Multiview, hint: ProxiedScene, gt: np.ndarray) -> dict[str, np.ndarray]:
@@ -304,10 +314,7 @@ def main(argv=None) -> int:
         weights[label if label not in weights else f"{label}_{len(weights)}"] = Path(c)
     auto = frozenset(f"{label}-auto" for label in weights) if args.auto_scale else frozenset()
     weights.update({a: weights[a.removesuffix("-auto")] for a in sorted(auto)})
-    sets = heldout_sets(args.quick, args.scale)
-    if not sets:
-        raise SystemExit("no held-out set found: expected ../shared/data (or $RIGD_DATA) and/or "
-                         "$RIGD_EVAL_DATA; see docs/RESULTS.md §0")
+    sets = require_sets("heldout_eval", args.quick, args.scale)
     res = run(sets, weights, auto)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1, default=float))

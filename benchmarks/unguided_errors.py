@@ -37,7 +37,7 @@ import torch.nn.functional as F
 
 from benchmarks.common import report
 from benchmarks.depth_results import _occluded, _view_tensors
-from benchmarks.heldout_eval import fill_holes, heldout_sets, sgbm_predict, trainer_from
+from benchmarks.heldout_eval import fill_holes, require_sets, sgbm_predict, trainer_from
 from online.checkpoint import DEFAULT_WEIGHTS
 from online.regions import REGIONS, region_masks
 
@@ -129,10 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="two scenes per set")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    sets = heldout_sets(args.quick)
-    if not sets:
-        raise SystemExit("unguided_errors: no held-out set found: expected ../shared/data (or "
-                         "$RIGD_DATA) and/or $RIGD_EVAL_DATA; see docs/RESULTS.md §0")
+    sets = require_sets("unguided_errors", args.quick)
     tr = trainer_from(Path(args.checkpoint), 0.0, 1e-4)  # inference only
     cols = ["sgbm", "net bad", "net over", "net under", *(f"net {r}" for r in REGIONS),
             "net blobs", "net thin", "σ AUROC", "σ fill", "half fuse"]
