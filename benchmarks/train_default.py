@@ -224,6 +224,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--lr-min", type=float, default=5e-5)
     ap.add_argument("--w-proxy", type=float, default=LossConfig.w_proxy)
+    ap.add_argument("--w-proxy-fill", type=float, default=LossConfig.w_proxy_fill,
+                    help="weight of the proxy's background fill in its holes (0 = off)")
     ap.add_argument("--w-smooth", type=float, default=LossConfig.w_smooth,
                     help="λ4, the edge-aware smoothness weight (the paper's 0.03)")
     ap.add_argument("--full-res-from", type=int, default=1500)
@@ -274,7 +276,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    loss = LossConfig(w_proxy=args.w_proxy, w_smooth=args.w_smooth,
+    loss = LossConfig(w_proxy=args.w_proxy, w_proxy_fill=args.w_proxy_fill,
+                      w_smooth=args.w_smooth,
                       full_res_from_step=args.full_res_from)
     cfg = TrainConfig(preset="small", lr=args.lr, batch=args.batch, loss=loss,
                       trainable=args.train_only, guide_train=args.train_only != "all")

@@ -37,7 +37,7 @@ from online.losses import (
     smoothness_loss,
     uncertain_l1_loss,
 )
-from online.proxy import proxy_loss
+from online.proxy import proxy_fill_loss, proxy_loss
 from online.warp import warp_to_center
 from rig.errors import ConfigError
 from rig.views import reference_first
@@ -86,6 +86,10 @@ class LossConfig:
     # the step-2400 weights on the Middlebury triplets (200 steps) gave Bad-2 4.28 % at 0.5
     # against 4.7 % at 0.2 with cross-checked labels only
     w_proxy: float = 0.5
+    # Proxy fill (online/proxy.py proxy_fill_loss): weight of the same robust L1 in the proxy's
+    # holes, to the row's background fill of the kept labels (what the no-network baseline puts
+    # there). 0 = off (the shipped weights were trained without it).
+    w_proxy_fill: float = 0.0
     # Supervised term (online/supervised.py) for batches that carry exact ground truth ("gt",
     # the sim's; synthetic pretraining, benchmarks/pretrain.py): w_supervised · (smooth-L1_β
     # + w_sup_nll · Laplacian NLL of log σ + sup_nll_offset, the disparity σ in px being
@@ -108,8 +112,9 @@ class LossConfig:
         if self.t_sigma_percentile is not None and not 0 < self.t_sigma_percentile < 100:
             raise ConfigError(f"loss t_sigma_percentile: expected in (0, 100) or null, got "
                               f"{self.t_sigma_percentile}")
-        if self.w_proxy < 0:
-            raise ConfigError(f"loss w_proxy: expected ≥ 0, got {self.w_proxy}")
+        if self.w_proxy < 0 or self.w_proxy_fill < 0:
+            raise ConfigError(f"loss w_proxy, w_proxy_fill: expected ≥ 0, got {self.w_proxy}, "
+                              f"{self.w_proxy_fill}")
         if self.w_supervised < 0 or self.w_sup_nll < 0 or self.sup_beta < 0:
             raise ConfigError(f"loss w_supervised, w_sup_nll, sup_beta: expected ≥ 0, got "
                               f"{self.w_supervised}, {self.w_sup_nll}, {self.sup_beta}")
@@ -197,6 +202,11 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
             proxy_loss(outputs[v][0].float() / _scale(scales, v, outputs[v][0]), labels.float(),
                        keep) for v in views]).mean()
         terms["total"] = terms["total"] + cfg.w_proxy * terms["proxy"]
+        if cfg.w_proxy_fill > 0:
+            terms["proxy_fill"] = torch.stack([
+                proxy_fill_loss(outputs[v][0].float() / _scale(scales, v, outputs[v][0]),
+                                labels.float(), keep) for v in views]).mean()
+            terms["total"] = terms["total"] + cfg.w_proxy_fill * terms["proxy_fill"]
     return terms
 
 

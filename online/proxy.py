@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from online.refine import background_fill
 from online.regions import local_std
 from online.sgbm import sgbm_disparity
 
@@ -136,6 +137,46 @@ def proxy_stats(proxy: np.ndarray, keep: np.ndarray, gt: np.ndarray | None) -> d
             out["epe"] = float(err.mean())
             out["bad1"] = float((err > 1.0).mean() * 100.0)
     return out
+
+
+def hole_runs(keep: Tensor) -> Tensor:
+    """(B, 1, H, W) int64: at each pixel that is not kept, the length (px) of the run of
+    not-kept pixels along its row that it belongs to; 0 at kept pixels. keep: (B, 1, H, W)
+    bool. A run open to the border counts to the border."""
+    w = keep.shape[-1]
+    cols = torch.arange(w, device=keep.device).expand_as(keep)
+    last = torch.where(keep, cols, torch.full_like(cols, -1)).cummax(-1).values
+    flipped = torch.where(keep.flip(-1), cols, torch.full_like(cols, -1)).cummax(-1).values
+    nxt = (w - 1 - flipped).flip(-1)  # the first kept column at or after u (w: none)
+    return torch.where(keep, torch.zeros_like(cols), nxt - last - 1)
+
+
+def proxy_fill_loss(disp: Tensor, proxy: Tensor, keep: Tensor, eps: float = 0.1,
+                    max_run: int = 32) -> Tensor:
+    """The robust L1 of :func:`proxy_loss` in the proxy's *holes*, to the row's background
+    fill of the kept labels (online/refine.py ``background_fill``: the smaller of the nearest
+    kept values to the left and right). Holes open to the crop's border on their row have no
+    such pair of neighbours and are left out, and so are runs of holes longer than
+    ``max_run`` px along the row (:func:`hole_runs`). disp, proxy: (B, 1, H, W) reference px;
+    keep: (B, 1, H, W) bool. 0 (with a gradient path) when there is no such hole pixel.
+
+    Why ``max_run``: on the sim's exact disparity (four 640×480 scenes each; the shipped
+    weights), in holes of ≤ 32 px the fill is nearer the truth than the net (ideal sim EPE 2.52
+    vs 3.62 px, Bad-2 16 vs 37 %; hard sim 3.39 vs 3.98 px, 21 vs 34 %), but over all holes of
+    the hard sim — wide textureless areas, 21 % of its pixels — it is worse (5.23 vs 3.06 px).
+
+    Why: the unguided net's held-out errors are mostly confident over-estimates over areas
+    where the proxy has no label — textureless planes and background hidden in a side view
+    (benchmarks/unguided_errors.py) — which the photometric terms cannot settle (flat there)
+    and the proxy term never sees. The background fill is what the no-network baseline puts
+    there, and it scores 0.93 % Bad-2 on the held-out triplets where the net scores 2.14."""
+    if disp.shape != proxy.shape or disp.shape != keep.shape:
+        raise ValueError(f"proxy fill: expected disp, proxy and keep of one shape, got "
+                         f"{tuple(disp.shape)}, {tuple(proxy.shape)}, {tuple(keep.shape)}")
+    fill = background_fill(proxy.float(), keep, both_sides=True)
+    holes = ~keep & torch.isfinite(fill) & (hole_runs(keep) <= max_run)
+    target = torch.where(holes, fill, torch.zeros_like(fill)).to(disp.dtype)
+    return proxy_loss(disp, target, holes, eps)
 
 
 def proxy_loss(disp: Tensor, proxy: Tensor, keep: Tensor, eps: float = 0.1) -> Tensor:

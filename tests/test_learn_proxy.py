@@ -8,7 +8,15 @@ import pytest
 import torch
 
 from online.multiscopic import LossConfig, multiscopic_loss
-from online.proxy import ProxyConfig, multiscopic_proxy, proxy_loss, proxy_stats
+from online.proxy import (
+    ProxyConfig,
+    hole_runs,
+    multiscopic_proxy,
+    proxy_fill_loss,
+    proxy_loss,
+    proxy_stats,
+)
+from rig.errors import ConfigError
 
 
 def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -145,6 +153,43 @@ def test_proxy_loss_counts_kept_pixels_only():
     assert (disp.grad[..., 2:, :] == 0).all() and (disp.grad[..., :2, :] > 0).all()
     with pytest.raises(ValueError, match="one shape"):
         proxy_loss(disp, proxy[..., :3], keep)
+
+
+def test_proxy_fill_pulls_interior_holes_to_the_background_and_skips_open_ones():
+    # one row: kept 7 | hole | kept 3 | hole to the border. The interior hole's target is the
+    # background (the smaller neighbour, 3); the open one has no pair of neighbours: no term
+    proxy = torch.tensor([[7.0, 0, 0, 3.0, 0, 0]]).view(1, 1, 1, 6)
+    keep = proxy > 0
+    disp = torch.tensor([[7.0, 5.0, 3.0, 3.0, 9.0, 9.0]]).view(1, 1, 1, 6).requires_grad_()
+    loss = proxy_fill_loss(disp, proxy, keep, eps=0.0)
+    assert loss.item() == pytest.approx((2.0 + 0.0) / 2)  # pixels 1 and 2 only
+    proxy_fill_loss(disp, proxy, keep).backward()  # ε > 0: a gradient at a zero residual
+    g = disp.grad.view(-1)
+    assert g[1] > 0 and g[2] == 0  # the foreground-side over-estimate is pulled down
+    assert (g[[0, 3, 4, 5]] == 0).all()  # kept pixels (the proxy term's) and the open hole
+    # nothing to fill: zero, still a graph
+    none = proxy_fill_loss(disp, proxy, torch.ones_like(keep))
+    assert none.item() == 0.0 and none.requires_grad
+    with pytest.raises(ValueError, match="proxy fill: expected"):
+        proxy_fill_loss(disp, proxy[..., :3], keep)
+    # a hole wider than max_run (a textureless wall, where the fill is a guess) is left out
+    assert proxy_fill_loss(disp, proxy, keep, eps=0.0, max_run=1).item() == 0.0
+    k = torch.tensor([0, 1, 0, 0, 1, 1, 0, 0, 0]).bool().view(1, 1, 1, -1)
+    assert hole_runs(k).view(-1).tolist() == [1, 0, 2, 2, 0, 0, 3, 3, 3]
+
+
+def test_proxy_fill_weight_adds_its_term_to_the_total():
+    images, outputs, proxy = _batch()
+    base = multiscopic_loss(images, outputs, {}, LossConfig(w_proxy=0.5), proxy=proxy)
+    terms = multiscopic_loss(images, outputs, {}, LossConfig(w_proxy=0.5, w_proxy_fill=0.2),
+                             proxy=proxy)
+    expected = torch.stack([proxy_fill_loss(outputs[v][0], *proxy)
+                            for v in ("right", "left")]).mean()
+    torch.testing.assert_close(terms["proxy_fill"], expected)
+    torch.testing.assert_close(terms["total"], base["total"] + 0.2 * expected)
+    assert "proxy_fill" not in base
+    with pytest.raises(ConfigError, match="w_proxy_fill"):
+        LossConfig(w_proxy_fill=-0.1)
 
 
 def _batch(seed: int = 0):
