@@ -6,7 +6,10 @@ one checkpoint of a run to the next at the same learning rate (docs/RESULTS.md �
 any leg gained. An average of nearby iterates sits nearer the middle of the region the steps
 wander in, and an EMA that starts at the run's initial weights keeps some of them (a
 weight-space blend of the start and the fine-tuned net), which is what a fine-tuning leg loses
-on the sets it does not train on.
+on the sets it does not train on. Measured once: the mean of the sixth leg's four step files
+scored 1.280 × SGBM against 1.273 for its start (its steps 12000 and 13500: 1.227 and 1.303;
+docs/RESULTS.md §0g): no gain from averaging there; the tools stay for runs whose iterates
+do wander around a better centre.
 
 A state here is a network ``state_dict()``: floating tensors are averaged; integer buffers
 (BatchNorm's ``num_batches_tracked``) are counters, taken from the newest state. BatchNorm's
