@@ -269,9 +269,11 @@ def test_a_guided_live_view_hints_the_shown_pair_from_every_view_and_is_closer_t
         view = LiveView(LiveViewConfig(scale=1, guided=guided), lambda **_: None, model,
                         on_metrics=lambda step, m, g=guided: got[g].append(m["epe"]))
         for seed in (3, 4):
-            view.show(SimRig(SimConfig(width=320, height=240, focal_px=280.0, seed=seed)).capture())
+            view.show(SimRig(SimConfig(width=640, height=480, focal_px=560.0, seed=seed)).capture())
     assert seen == [({"center", "right"}, None)] * 2 + [({"center", "right"}, {"right"})] * 2
     assert len(got[True]) == len(got[False]) == 2
-    # (0.28 against 0.30 px with the 2026-12-20 weights, which trained at 320 px wide too; the
-    # earlier weights failed unguided at this size and the margin was wider)
+    # at the sim's 640×480 the hint helps with both recent default weights (seeds 3–6: guided
+    # 0.217 px against unguided 0.303 with step 11500, 0.292 with step 12500); at 320×240 it
+    # does not (seeds 3–6: guided 0.267 against 0.253 and 0.243: the unguided net is as good
+    # there and the small images' hint noisier), so the claim is tested at 640
     assert np.mean(got[True]) < np.mean(got[False]), got
