@@ -39,6 +39,7 @@ from benchmarks.common import report
 from benchmarks.depth_results import _occluded, _view_tensors
 from benchmarks.heldout_eval import fill_holes, require_sets, sgbm_predict, trainer_from
 from online.checkpoint import DEFAULT_WEIGHTS
+from online.metrics import disparity_metrics
 from online.regions import REGIONS, region_masks
 
 
@@ -83,8 +84,7 @@ def error_anatomy(pred: np.ndarray, gt: np.ndarray, regions: dict[str, np.ndarra
 
 
 def _bad2(pred: np.ndarray, gt: np.ndarray) -> float:
-    known = gt > 0
-    return float((np.abs(pred - gt)[known] > 2.0).mean() * 100)
+    return disparity_metrics(pred, gt)["bad2"]
 
 
 def _predict(tr, images: dict[str, torch.Tensor], f: float) -> tuple[np.ndarray, np.ndarray]:

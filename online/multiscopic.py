@@ -37,7 +37,7 @@ from online.losses import (
     smoothness_loss,
     uncertain_l1_loss,
 )
-from online.proxy import proxy_fill_loss, proxy_loss
+from online.proxy import proxy_fill_target, proxy_loss
 from online.warp import warp_to_center
 from rig.errors import ConfigError
 from rig.views import reference_first
@@ -203,9 +203,10 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
                        keep) for v in views]).mean()
         terms["total"] = terms["total"] + cfg.w_proxy * terms["proxy"]
         if cfg.w_proxy_fill > 0:
+            target, holes = proxy_fill_target(labels, keep)  # once: the same for every view
             terms["proxy_fill"] = torch.stack([
-                proxy_fill_loss(outputs[v][0].float() / _scale(scales, v, outputs[v][0]),
-                                labels.float(), keep) for v in views]).mean()
+                proxy_loss(outputs[v][0].float() / _scale(scales, v, outputs[v][0]), target,
+                           holes) for v in views]).mean()
             terms["total"] = terms["total"] + cfg.w_proxy_fill * terms["proxy_fill"]
     return terms
 

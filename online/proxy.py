@@ -151,6 +151,19 @@ def hole_runs(keep: Tensor) -> Tensor:
     return torch.where(keep, torch.zeros_like(cols), nxt - last - 1)
 
 
+def proxy_fill_target(proxy: Tensor, keep: Tensor, max_run: int = 32) -> tuple[Tensor, Tensor]:
+    """(target, holes) of :func:`proxy_fill_loss`, both (B, 1, H, W): the row's background
+    fill of the kept labels (online/refine.py ``background_fill``) and the interior holes of at
+    most ``max_run`` px along the row where it applies. One per batch: the same for every side
+    view's map. proxy: (B, 1, H, W) reference px; keep: (B, 1, H, W) bool. No gradient."""
+    if proxy.shape != keep.shape:
+        raise ValueError(f"proxy fill: expected proxy and keep of one shape, got "
+                         f"{tuple(proxy.shape)}, {tuple(keep.shape)}")
+    fill = background_fill(proxy.float(), keep, both_sides=True)
+    holes = ~keep & torch.isfinite(fill) & (hole_runs(keep) <= max_run)
+    return torch.where(holes, fill, torch.zeros_like(fill)), holes
+
+
 def proxy_fill_loss(disp: Tensor, proxy: Tensor, keep: Tensor, eps: float = 0.1,
                     max_run: int = 32) -> Tensor:
     """The robust L1 of :func:`proxy_loss` in the proxy's *holes*, to the row's background
@@ -159,6 +172,7 @@ def proxy_fill_loss(disp: Tensor, proxy: Tensor, keep: Tensor, eps: float = 0.1,
     such pair of neighbours and are left out, and so are runs of holes longer than
     ``max_run`` px along the row (:func:`hole_runs`). disp, proxy: (B, 1, H, W) reference px;
     keep: (B, 1, H, W) bool. 0 (with a gradient path) when there is no such hole pixel.
+    (:func:`proxy_fill_target` then :func:`proxy_loss`.)
 
     Why ``max_run``: on the sim's exact disparity (four 640×480 scenes each; the shipped
     weights), in holes of ≤ 32 px the fill is nearer the truth than the net (ideal sim EPE 2.52
@@ -170,13 +184,11 @@ def proxy_fill_loss(disp: Tensor, proxy: Tensor, keep: Tensor, eps: float = 0.1,
     (benchmarks/unguided_errors.py) — which the photometric terms cannot settle (flat there)
     and the proxy term never sees. The background fill is what the no-network baseline puts
     there, and it scores 0.93 % Bad-2 on the held-out triplets where the net scores 2.14."""
-    if disp.shape != proxy.shape or disp.shape != keep.shape:
-        raise ValueError(f"proxy fill: expected disp, proxy and keep of one shape, got "
-                         f"{tuple(disp.shape)}, {tuple(proxy.shape)}, {tuple(keep.shape)}")
-    fill = background_fill(proxy.float(), keep, both_sides=True)
-    holes = ~keep & torch.isfinite(fill) & (hole_runs(keep) <= max_run)
-    target = torch.where(holes, fill, torch.zeros_like(fill)).to(disp.dtype)
-    return proxy_loss(disp, target, holes, eps)
+    if disp.shape != proxy.shape:
+        raise ValueError(f"proxy fill: expected disp and proxy of one shape, got "
+                         f"{tuple(disp.shape)}, {tuple(proxy.shape)}")
+    target, holes = proxy_fill_target(proxy, keep, max_run)
+    return proxy_loss(disp, target.to(disp.dtype), holes, eps)
 
 
 def proxy_loss(disp: Tensor, proxy: Tensor, keep: Tensor, eps: float = 0.1) -> Tensor:
