@@ -1,0 +1,90 @@
+"""The network's own left–right check: a side pair matched both ways, and the center pixels
+whose two estimates disagree replaced by the row's background fill of the agreeing ones.
+
+Why: where the net matches center→right alone, a background pixel hidden in the right view has
+no match, and the net bleeds the foreground into it (an over-estimate at the depth edge: on the
+held-out Middlebury 2014 Motorcycle, 8.4 of the unguided net's 14.0 Bad-2 points sit at depth
+edges, 9.4 of them over-estimates). Matching the other way (the side view as reference, the
+center as its match) and keeping only the pixels both directions agree on is StereoSGBM's own
+``disp12MaxDiff`` check; the fill is the one SGBM's holes get (``online.refine.row_fill``), so
+the unguided net is compared with SGBM on the same post-processing.
+
+Convention (DESIGN.md, online/warp.py): for a center pixel ``u`` with disparity ``D_c(u)`` its
+match in the side view lies at ``u + sign·D_c(u)`` (sign −1 for the right view, +1 for the
+left); the side view's own map ``D_s`` (its pixels as reference, the center as their match)
+should give ``D_s(u + sign·D_c(u)) ≈ D_c(u)``. Shapes: (B, 1, H, W), px of the pair's baseline.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from online.fusion import fuse_sides
+from online.refine import row_fill
+from online.warp import VIEW_GEOMETRY, inside_mask, sample_shifted
+
+# the reversed pair of each side view: the side image takes the center's place, and the
+# center image the place of the view on the side opposite (the net matches "left" by mirroring)
+REVERSED = {"right": "left", "left": "right"}
+# added to a failing side's log σ: far above any σ the net predicts (|log σ| ≤ LOG_SIGMA_LIMIT)
+PENALTY = 1e3
+
+
+def lr_consistent(disp: Tensor, disp_back: Tensor, view: str, tau: float) -> Tensor:
+    """(B, 1, H, W) bool: True where the center→``view`` disparity ``disp`` and the
+    ``view``→center disparity ``disp_back`` (the side view as reference), sampled at each
+    center pixel's match, differ by at most ``tau`` px; also True where the match falls outside
+    the side image (nothing to check against: the estimate is kept). disp, disp_back: (B, 1, H,
+    W) px, ≥ 0."""
+    if view not in REVERSED:
+        raise ValueError(f"view: expected 'right' or 'left', got {view!r}")
+    if disp.shape != disp_back.shape:
+        raise ValueError(f"expected disp and disp_back of one shape, got {tuple(disp.shape)} "
+                         f"and {tuple(disp_back.shape)}")
+    if tau <= 0:
+        raise ValueError(f"tau: expected > 0 px, got {tau}")
+    sign = VIEW_GEOMETRY[view][1]
+    offset = sign * disp
+    back = sample_shifted(disp_back, offset)
+    return ((back - disp).abs() <= tau) | ~inside_mask(offset)
+
+
+def lr_fill(disp: Tensor, consistent: Tensor) -> Tensor:
+    """(B, 1, H, W) finite px: ``disp`` where ``consistent``, elsewhere the row's background
+    fill of the consistent pixels (the smaller of the nearest ones to the left and the right;
+    a row with none takes the fill down its column)."""
+    return row_fill(disp, consistent)
+
+
+def checked_sides(preds: dict[str, tuple[Tensor, Tensor]],
+                  back: dict[str, Tensor], tau: float,
+                  penalty: float = PENALTY) -> tuple[dict[str, tuple[Tensor, Tensor]], Tensor]:
+    """(preds with each side's log σ raised by ``penalty`` where it fails its check, the
+    (B, 1, H, W) bool mask of center pixels that pass in at least one side): the input of
+    ``online.fusion.fuse_sides``, so that a pixel hidden in one side view takes the other side's
+    estimate when that one passes. preds: view → (disp, log σ), each (B, 1, H, W), px of the
+    view's pair; back: view → that view's reversed-pair disparity (B, 1, H, W) px."""
+    out, any_ok = {}, None
+    for view, (d, s) in preds.items():
+        ok = lr_consistent(d, back[view], view, tau)
+        out[view] = (d, torch.where(ok, s, s + penalty))
+        any_ok = ok if any_ok is None else any_ok | ok
+    return out, any_ok
+
+
+def checked_match(match, center: Tensor, sides: dict[str, Tensor], tau: float,
+                  scales: dict[str, float] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """(disparity reference px, log σ, passed) of ``center`` against ``sides`` (view → image,
+    each (B, 3, H, W)) with the left–right check: every side pair matched both ways, the pairs
+    fused as ``online.fusion.fuse_sides`` does among the sides that pass, and the pixels that
+    pass in none (``passed`` False) filled by :func:`lr_fill`. ``match(center, sides)`` → view
+    → (disp px, log σ) is the net's matcher (``Trainer.predict`` without hints); twice the
+    matches of one plain call. scales: view → s_k as in fuse_sides."""
+    preds = match(center, sides)
+    back = {v: match(img, {REVERSED[v]: center})[REVERSED[v]][0] for v, img in sides.items()}
+    checked, passed = checked_sides(preds, back, tau)
+    disp, log_sigma = fuse_sides(checked, scales)
+    # where no side passed, every side carried the penalty: take it off again
+    log_sigma = torch.where(passed, log_sigma, log_sigma - PENALTY)
+    return lr_fill(disp, passed), log_sigma, passed

@@ -1,0 +1,121 @@
+"""The net's own left–right check (online/consistency.py): the geometry of the check on maps
+whose occlusions are known exactly, the fusion of two checked side pairs, and on the sim with
+the shipped weights that it takes the foreground out of the occluded background."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from online.consistency import checked_match, checked_sides, lr_consistent, lr_fill
+from online.fusion import fuse_sides
+
+W, BG, FG, X0, X1 = 60, 4.0, 10.0, 20, 40  # a foreground bar on columns X0..X1 of a background
+
+
+def _maps(bleed: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(center→right map, right→center map, the true center map), each (1, 1, 3, W): the bar
+    at FG px in front of BG px. The right view sees the bar at columns X0−FG … X1−FG, so the
+    center's background on X0−(FG−BG) … X0−1 is hidden there; ``bleed``: the center map puts
+    the bar's disparity on that hidden band too, as a net matching one way does."""
+    true = torch.full((1, 1, 3, W), BG)
+    true[..., X0:X1 + 1] = FG
+    center = true.clone()
+    if bleed:
+        center[..., X0 - int(FG - BG):X0] = FG
+    right = torch.full((1, 1, 3, W), BG)
+    right[..., X0 - int(FG):X1 + 1 - int(FG)] = FG  # the bar, shifted by its disparity
+    return center, right, true
+
+
+def _failing(ok: torch.Tensor) -> list[int]:
+    return sorted(set(torch.nonzero(~ok[0, 0])[:, 1].tolist()))
+
+
+BAND = list(range(X0 - int(FG - BG), X0))  # the background hidden in the right view
+
+
+def test_check_flags_exactly_the_bled_band_and_the_fill_restores_the_background():
+    center, right, true = _maps(bleed=True)
+    ok = lr_consistent(center, right, "right", tau=1.0)
+    assert _failing(ok) == BAND
+    filled = lr_fill(center, ok)
+    assert torch.equal(filled, true)  # the band takes the background on its left, not the bar
+
+
+def test_a_correct_map_fails_only_where_the_side_view_cannot_see_and_the_fill_keeps_it():
+    center, right, true = _maps(bleed=False)
+    ok = lr_consistent(center, right, "right", tau=0.5)
+    assert _failing(ok) == BAND  # an occluded pixel has no match to agree with
+    assert torch.equal(lr_fill(center, ok), true)
+    # a wrong map whose matches leave the image on the left: nothing to check, kept
+    wrong = torch.full_like(center, 100.0)
+    assert bool(lr_consistent(wrong, right, "right", tau=0.5).all())
+    wrong[..., -1] = 50.0  # u − 50 = 9 lies inside: 50 against the right map's BG fails
+    assert _failing(lr_consistent(wrong, right, "right", tau=0.5)) == [W - 1]
+
+
+def test_left_view_is_checked_in_the_mirrored_direction():
+    center, right, _ = _maps(bleed=True)
+    c, s = center.flip(-1), right.flip(-1)  # the left pair of the mirrored scene
+    assert _failing(lr_consistent(c, s, "left", tau=0.5)) == sorted(W - 1 - u for u in BAND)
+    assert _failing(lr_consistent(c, s, "right", tau=0.5)) != _failing(
+        lr_consistent(c, s, "left", tau=0.5))
+
+
+@pytest.mark.parametrize("bad", [{"view": "top"}, {"tau": 0.0}])
+def test_bad_arguments_name_what_is_wrong(bad):
+    center, right, _ = _maps(bleed=False)
+    kw = {"view": "right", "tau": 1.0} | bad
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        lr_consistent(center, right, **kw)
+
+
+def test_two_checked_sides_take_the_side_that_passes():
+    center, right, true = _maps(bleed=True)
+    # the left pair sees the band hidden in the right view: its map is the true one, but its σ
+    # is larger everywhere, so the unchecked fusion keeps the right pair's bleed. The left view
+    # sees the bar at X0+FG … X1+FG (and hides the background just right of it, which the
+    # right pair gets right)
+    left = torch.full_like(true, BG)
+    left[..., X0 + int(FG):X1 + 1 + int(FG)] = FG
+    preds = {"right": (center, torch.zeros_like(center)), "left": (true, torch.ones_like(true))}
+    checked, passed = checked_sides(preds, {"right": right, "left": left}, tau=1.0)
+    assert bool(passed.all())
+    assert torch.equal(fuse_sides(checked)[0], true)
+    assert not torch.equal(fuse_sides(preds)[0], true)  # without the check the bleed stays
+
+
+def test_checked_match_matches_each_pair_both_ways_and_fills_what_fails_everywhere():
+    center, right, true = _maps(bleed=True)
+    img_c, img_r = torch.zeros(1, 3, 3, W), torch.ones(1, 3, 3, W)
+    calls = []
+
+    def match(c, sides):  # an oracle matcher: the maps above, by which image is the reference
+        (view, _), = sides.items()
+        calls.append(view)
+        if c is img_c:
+            return {"right": (center, torch.zeros_like(center))}
+        return {"left": (right, torch.zeros_like(right))}
+
+    disp, log_sigma, passed = checked_match(match, img_c, {"right": img_r}, tau=1.0)
+    assert calls == ["right", "left"]  # center→right, then right as reference against the center
+    assert torch.equal(disp, true)
+    assert int((~passed).sum()) == 3 * int(FG - BG)
+    assert float(log_sigma.abs().max()) == 0.0  # the penalty taken off where no side passed
+
+
+@pytest.mark.slow
+def test_on_the_sim_the_check_lowers_the_occluded_error_of_the_shipped_net():
+    from benchmarks.depth_results import sim_set, trainer_from
+    from benchmarks.lr_check import score
+    from online.checkpoint import DEFAULT_WEIGHTS
+
+    tr = trainer_from(DEFAULT_WEIGHTS, 0.0, 1e-4)
+    scenes = sim_set(31, 2, hard=False, size=(320, 240))
+    got = score(scenes, tr, [1.0])
+    plain, checked = got["net"]["right"], got["lr 1"]["right"]
+    assert np.isfinite(plain["occ_bad2"]) and checked["filled"] > 0
+    assert checked["occ_bad2"] < 0.8 * plain["occ_bad2"]
+    assert checked["bad2"] < plain["bad2"]
