@@ -28,6 +28,7 @@ from benchmarks.common import shared_data_dir
 from capture.multiview import Multiview
 from online.adapt import AdaptConfig, ProxiedScene, adapt
 from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+from online.consistency import DEFAULT_TAU, checked_match
 from online.fusion import fuse_sides
 from online.guide import GUIDE_PROXY, map_guides
 from online.multiscopic import LossConfig
@@ -102,6 +103,20 @@ def net_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None,
     d = trainer.predict(_view_tensors(mv, ("center", "right")), _guides(mv, ps, ["right"]),
                         auto_scale=auto_scale)["right"][0][0, 0].numpy()
     return d / float(mv.scale("right"))
+
+
+def net_predict_checked(trainer: Trainer, mv: Multiview, auto_scale: bool = False,
+                        tau: float = DEFAULT_TAU) -> np.ndarray:
+    """Center–right disparity in reference px with the net's own left–right check (the pair
+    matched both ways, pixels that disagree by more than ``tau`` px background-filled;
+    online/consistency.py): what ``rigd infer --no-guide`` writes for a pair."""
+    t = _view_tensors(mv, ("center", "right"))
+
+    def match(center, sides):
+        return trainer.predict({"center": center, **sides}, auto_scale=auto_scale)
+
+    d, _, _ = checked_match(match, t["center"], {"right": t["right"]}, tau)
+    return d[0, 0].numpy() / float(mv.scale("right"))
 
 
 def net_predict_sides(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None) -> np.ndarray:

@@ -11,7 +11,9 @@ Methods, all center→right:
 - ``proxy_fill``: no network — the guided stage's hint (the multiscopic proxy, GUIDE_PROXY; on
   a pair SGBM's left–right check alone) with its holes filled by the row's background
   (online/baseline.py, ``rigd eval --method proxy``);
-- ``net``: the weights unguided; ``guided``: the weights with the hint (the guided stage);
+- ``net``: the weights unguided; ``net_lr``: unguided with the net's own left–right check
+  (online/consistency.py: the pair matched both ways, disagreeing pixels background-filled —
+  what ``rigd infer --no-guide`` writes for a pair); ``guided``: the weights with the hint (the guided stage);
   on three-view sets also ``both`` (unguided and guided): both side pairs matched, each pixel
   from the pair with the smaller σ — what ``rigd infer CENTER RIGHT LEFT`` writes.
 
@@ -43,6 +45,7 @@ from benchmarks.depth_results import (
     _occluded,
     middlebury_set,
     net_predict,
+    net_predict_checked,
     net_predict_views,
     proxied,
     sgbm_predict,
@@ -194,7 +197,9 @@ def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path],
             else:
                 got[tag] = [net_predict(tr, mv, h, label in auto)
                             for mv, h in zip(scenes, gs, strict=True)]
-        for tag in (label, f"{label}_guided", f"{label}_both", f"{label}_both_guided"):
+        got[f"{label}_lr"] = [net_predict_checked(tr, mv, label in auto) for mv in scenes]
+        for tag in (label, f"{label}_lr", f"{label}_guided", f"{label}_both",
+                    f"{label}_both_guided"):
             if tag in got:  # the tables' order: unguided, guided, then both side pairs
                 preds[tag] = got[tag]
     res: dict = {"set": name, "n_scenes": len(scenes), "methods": {}}
@@ -236,6 +241,8 @@ def _label(method: str) -> str:
     method = method.removesuffix("_guided")
     if method.endswith("_both"):
         return f"{method.removesuffix('_both')}, {mode}, both side pairs (rigd infer with LEFT)"
+    if method.endswith("_lr"):
+        return f"{method.removesuffix('_lr')}, unguided, own left–right check (rigd infer --no-guide)"
     return f"{method}, {mode}"
 
 

@@ -27,6 +27,11 @@ from online.warp import VIEW_GEOMETRY, inside_mask, sample_shifted
 # the reversed pair of each side view: the side image takes the center's place, and the
 # center image the place of the view on the side opposite (the net matches "left" by mirroring)
 REVERSED = {"right": "left", "left": "right"}
+# The default threshold, px of the pair: chosen on the sim's validation scenes alone (seed 777,
+# ideal and hard; 0.5 / 1 / 2 px, mean center→right Bad-2 18.46 / 18.38 / 18.38 against 18.52
+# unchecked; benchmarks/results/lr_check_sim.json), then scored once on the held-out sets
+# (docs/RESULTS.md §0h)
+DEFAULT_TAU = 2.0
 # added to a failing side's log σ: far above any σ the net predicts (|log σ| ≤ LOG_SIGMA_LIMIT)
 PENALTY = 1e3
 

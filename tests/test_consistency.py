@@ -119,3 +119,10 @@ def test_on_the_sim_the_check_lowers_the_occluded_error_of_the_shipped_net():
     assert np.isfinite(plain["occ_bad2"]) and checked["filled"] > 0
     assert checked["occ_bad2"] < 0.8 * plain["occ_bad2"]
     assert checked["bad2"] < plain["bad2"]
+
+
+def test_the_cli_default_is_the_threshold_chosen_on_the_sim():
+    from online.consistency import DEFAULT_TAU
+    from rig.app.commands.args import LR_CHECK_PX
+
+    assert LR_CHECK_PX == DEFAULT_TAU  # args.py keeps a literal so that --help imports no torch

@@ -129,8 +129,11 @@ def sim_scenes():
 def test_heldout_eval_scores_every_method_and_the_hint_holes(sim_scenes):
     res = heldout_eval.evaluate_set("sim", sim_scenes, {"default": DEFAULT_WEIGHTS})
     ms = res["methods"]
-    assert set(ms) == {"sgbm", "proxy_fill", "default", "default_guided", "default_both",
-                       "default_both_guided"}
+    assert set(ms) == {"sgbm", "proxy_fill", "default", "default_lr", "default_guided",
+                       "default_both", "default_both_guided"}
+    # the net's own left–right check fills the occlusions it bleeds the foreground into
+    lr = ms["default_lr"]["mean"]
+    assert lr["holes_occluded_bad2"] < ms["default"]["mean"]["holes_occluded_bad2"]
     # both side pairs (a three-view set): a pixel hidden in the right view is matched in the
     # left one, so where the right view is blind the fused map is the better one
     both, one = ms["default_both"]["mean"], ms["default"]["mean"]
@@ -145,6 +148,7 @@ def test_heldout_eval_scores_every_method_and_the_hint_holes(sim_scenes):
     table = heldout_eval.table_all([res])
     assert "no network: proxy + row fill" in table and "default, guided" in table
     assert "default, unguided, both side pairs (rigd infer with LEFT)" in table
+    assert "default, unguided, own left–right check (rigd infer --no-guide)" in table
     holes = heldout_eval.table_holes([res])
     assert "row fill of the hint" in holes and "StereoSGBM" not in holes
     (line,) = heldout_eval.verdict([res])

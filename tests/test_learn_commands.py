@@ -147,7 +147,7 @@ def test_train_under_torchrun_uses_ddp_and_writes_one_checkpoint(scenes, tmp_pat
     assert ckpt_mod.read_checkpoint(out / "last.pt")["trainer"]["step"] == 3
 
 
-def test_infer_with_the_shipped_weights_is_guided_and_beats_its_unguided_self(tmp_path, capsys):
+def test_infer_with_the_shipped_weights_is_guided_and_beats_the_net_alone(tmp_path, capsys):
     # the default weights take the views' multiscopic proxy as a hint (online/guide.py); on a
     # fresh sim scene that must bring the disparity closer to the truth than --no-guide
     mv = sim.SimRig(sim.SimConfig(width=320, height=240, focal_px=280.0, seed=4242)).render()
@@ -157,14 +157,44 @@ def test_infer_with_the_shipped_weights_is_guided_and_beats_its_unguided_self(tm
         cv2.imwrite(str(paths[v]), cv2.cvtColor(mv.images[v], cv2.COLOR_RGB2BGR))
     gt = np.nan_to_num(mv.gt_disparity.astype(np.float32))
     epe = {}
-    for label, extra in (("guided", []), ("unguided", ["--no-guide"])):
+    # the net alone: --lr-check 0 (its own left–right check, on by default without the hint,
+    # is a fill of its own: tested below)
+    for label, extra in (("guided", []), ("unguided", ["--no-guide", "--lr-check", "0"])):
         out = tmp_path / label
         assert main(["infer", str(paths["center"]), str(paths["right"]), str(paths["left"]),
                      "-o", str(out), "--threads", "1", *extra]) == 0
         epe[label] = disparity_metrics(np.load(out / "disparity.npy"), gt)["epe"]
     # (0.269 against 0.286 px with the 2026-12-22 step-12500 weights, 0.270 against 0.314 with
-    # step 11500: the guided output stayed, the unguided net came nearer to it)
+    # step 11500: the guided output stayed, the unguided net came nearer to it; unguided with
+    # its left–right check, 0.256, it is below the guided output on this scene)
     assert epe["guided"] < epe["unguided"], epe
+
+
+def test_infer_no_guide_checks_left_right_and_beats_the_unchecked_net(tmp_path, capsys):
+    # unguided, `rigd infer` matches the pair both ways (online/consistency.py) and fills the
+    # pixels the two directions disagree on, mostly background the right view cannot see
+    mv = sim.SimRig(sim.SimConfig(width=320, height=240, focal_px=280.0, seed=4243)).render()
+    paths = {}
+    for v in ("center", "right"):
+        paths[v] = tmp_path / f"{v}.png"
+        cv2.imwrite(str(paths[v]), cv2.cvtColor(mv.images[v], cv2.COLOR_RGB2BGR))
+    gt = np.nan_to_num(mv.gt_disparity.astype(np.float32))
+    occ = np.asarray(mv.occlusion["right"], bool)
+    got = {}
+    for label, extra in (("checked", []), ("unchecked", ["--lr-check", "0"])):
+        out = tmp_path / label
+        assert main(["infer", str(paths["center"]), str(paths["right"]), "-o", str(out),
+                     "--threads", "1", "--no-guide", *extra]) == 0
+        d = np.load(out / "disparity.npy")
+        got[label] = (disparity_metrics(d, gt)["bad2"],
+                      disparity_metrics(d, gt, valid=(gt > 0) & occ)["bad2"])
+    assert got["checked"][1] < 0.8 * got["unchecked"][1], got  # the occluded background
+    assert got["checked"][0] < got["unchecked"][0], got
+    with pytest.raises(SystemExit) as e:
+        main(["infer", str(paths["center"]), str(paths["right"]), "-o", str(tmp_path / "x"),
+              "--no-guide", "--lr-check", "-1"])
+    assert e.value.code == 2
+    assert "--lr-check: expected a threshold in px ≥ 0 (0: off), got '-1'" in capsys.readouterr().err
 
 
 def test_infer_min_width_upsamples_a_small_camera_to_the_weights_scale(tmp_path):

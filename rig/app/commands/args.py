@@ -60,9 +60,31 @@ def add_min_width_arg(p: argparse.ArgumentParser) -> None:
                         "--min-width 640)")
 
 
+# online.consistency.DEFAULT_TAU (chosen on the sim; tests/test_consistency.py checks they
+# agree): a literal here, so that ``--help`` imports no torch
+LR_CHECK_PX = 2.0
+
+
+def _px_or_off(value: str) -> float:
+    try:
+        px = float(value)
+    except ValueError:
+        px = float("nan")
+    if not px >= 0:
+        raise argparse.ArgumentTypeError(f"expected a threshold in px ≥ 0 (0: off), got {value!r}")
+    return px
+
+
 def add_guide_arg(p: argparse.ArgumentParser) -> None:
     """``--no-guide``: run a guided net without its hint (the multiscopic SGBM proxy of the
-    views, online/guide.py), which saves the two SGBM runs per image set."""
+    views, online/guide.py), which saves the two SGBM runs per image set; ``--lr-check PX``:
+    the unguided net's own left–right check (online/consistency.py)."""
     p.add_argument("--no-guide", dest="guide", action="store_false",
                    help="do not pass the views' multiscopic SGBM proxy to a guided net as its "
                         "hint (faster: no SGBM runs; less accurate at depth edges)")
+    p.add_argument("--lr-check", type=_px_or_off, default=LR_CHECK_PX, metavar="PX",
+                   help="without the hint (--no-guide, or weights with no guided stage): match "
+                        "each pair both ways and replace the center pixels whose two disparities "
+                        "differ by more than PX by the row's background fill, as StereoSGBM's "
+                        f"own left–right check (default {LR_CHECK_PX:g}; 0: off, half the "
+                        "network time)")

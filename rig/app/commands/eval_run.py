@@ -21,6 +21,7 @@ import torch
 
 from online.baseline import proxy_baseline
 from online.checkpoint import load_network, resolve_checkpoint
+from online.consistency import REVERSED, checked_match
 from online.data import SceneDataset
 from online.guide import scene_guides
 from online.metrics import METRIC_NAMES, disparity_metrics, mean_metrics
@@ -99,9 +100,16 @@ def run(args) -> int:
                 guides = {v: g.to(device) for v, g in scene_guides(
                     views, {v: float(item["scales"].get(v, 1.0)) for v in views
                             if v != "center"}).items() if v == side}
+            pair = (c[None].to(device), {side: s[None].to(device)})
             with torch.no_grad():
-                d, _ = match_many(net, c[None].to(device), {side: s[None].to(device)},
-                                  guides, min_width=args.min_width)[side]
+                # unguided: what `rigd infer --no-guide` writes (rows of a rig only: the check
+                # mirrors along the row)
+                if guides is None and args.lr_check > 0 and side in REVERSED:
+                    d, _, _ = checked_match(
+                        lambda r, v: match_many(net, r, v, None, min_width=args.min_width),
+                        *pair, args.lr_check)
+                else:
+                    d, _ = match_many(net, *pair, guides, min_width=args.min_width)[side]
             pred = d[0, 0].float().cpu().numpy()
         dt = time.perf_counter() - t0
         gt = item["disparity"][0].numpy() * item["scales"].get(side, 1.0)  # own-pair px
@@ -116,7 +124,9 @@ def run(args) -> int:
     mean = mean_metrics([m for _, m in rows])
     mean["time_s"] = float(np.mean([m["time_s"] for _, m in rows]))
     guided = method == "net" and args.guide and net.guided
+    checked = method == "net" and not guided and args.lr_check > 0
     print(f"method {method}" + (" guided by the multiscopic SGBM proxy" if guided else "")
+          + (f" with its own left–right check ({args.lr_check:g} px)" if checked else "")
           + (" (multiscopic SGBM proxy + background fill, no network)"
              if method == "proxy" else "")
           + (f"  checkpoint {ckpt}" if ckpt else "") + f"  max disp {max_disp}")
@@ -125,6 +135,7 @@ def run(args) -> int:
         print(f"{len(rows)} scene(s) evaluated, {bad} bad scene(s) skipped (see the warnings)")
     if args.json:
         out = {"method": method, "checkpoint": str(ckpt) if ckpt else None, "max_disp": max_disp,
+               "guided": guided, "lr_check_px": args.lr_check if checked else 0.0,
                "scenes": [{"scene": n, **m} for n, m in rows], "mean": mean, "bad_scenes": bad}
         try:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)

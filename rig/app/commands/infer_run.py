@@ -4,7 +4,10 @@ Writes to OUT_DIR: ``disparity.png`` (16-bit, disparity × 256, the KITTI conven
 ``disparity.npy`` (float32 px), ``disparity_color.png`` (turbo colour map, near = warm),
 ``uncertainty.png`` (8-bit, log σ mapped linearly from [-6, 6]) and ``uncertainty.npy``
 (float32 σ). With a LEFT image both pairs are matched and each pixel keeps the estimate with
-the smaller σ (the left pair is assumed to have the same baseline as the right one).
+the smaller σ (the left pair is assumed to have the same baseline as the right one). Without the hint
+(``--no-guide``) every pair is also matched the other way and the center pixels whose two
+disparities disagree by more than ``--lr-check`` px take the row's background fill
+(online/consistency.py).
 
 The implementation: :mod:`rig.app.commands.infer` holds the parser, so that
 ``rigd infer --help`` imports no torch.
@@ -19,6 +22,7 @@ import numpy as np
 import torch
 
 from online.checkpoint import load_network, resolve_checkpoint
+from online.consistency import checked_match
 from online.fusion import fuse_sides
 from online.guide import scene_guides
 from online.network import LOG_SIGMA_LIMIT, match_many
@@ -101,10 +105,15 @@ def run(args) -> int:
                     "StereoSGBM hint")
         guides = {v: g.to(device) for v, g in
                   scene_guides(images, {v: 1.0 for v in images if v != "center"}).items()}
+    sides = {v: t[v] for v in ("right", "left") if v in t}
     with torch.no_grad():
-        out = match_many(net, t["center"], {v: x for v, x in t.items() if v != "center"},
-                         guides, min_width=args.min_width)
-    disp, log_sigma = fuse_sides({v: out[v] for v in ("right", "left") if v in out})
+        if guides is None and args.lr_check > 0:  # unguided: the net's own left–right check
+            disp, log_sigma, _ = checked_match(
+                lambda c, s: match_many(net, c, s, None, min_width=args.min_width),
+                t["center"], sides, args.lr_check)
+        else:
+            out = match_many(net, t["center"], sides, guides, min_width=args.min_width)
+            disp, log_sigma = fuse_sides(out)
     d = disp[0, 0].float().cpu().numpy()
     s = log_sigma[0, 0].float().cpu().numpy()
     write_outputs(Path(args.out), d, s, net.preset.max_disp)
