@@ -76,10 +76,12 @@ def finetune(scenes_dir: Path, ckpt_dir: Path, steps: int, start: Path, holdout_
 
 def criteria(res: dict) -> list[str]:
     """The issue's two lines: unguided Bad-2 −30 % or better, guided Bad-2 not raised; on a
-    three-view set the same two again for both side pairs (what ``rigd infer`` writes there)."""
+    three-view set the same two again for both side pairs (what ``rigd infer`` writes there);
+    and the unguided line for the net with its own left–right check (``rigd infer --no-guide``
+    on a pair)."""
     m = res["methods"]
     out = []
-    for tag, what in (("", ""), ("_both", ", both side pairs")):
+    for tag, what in (("", ""), ("_lr", ", own left–right check"), ("_both", ", both side pairs")):
         if f"start{tag}" not in m or f"adapted{tag}" not in m:
             continue  # both side pairs: three-view sets only
         b0, b1 = m[f"start{tag}"]["mean"]["all_bad2"], m[f"adapted{tag}"]["mean"]["all_bad2"]
