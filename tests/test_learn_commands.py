@@ -197,6 +197,24 @@ def test_infer_no_guide_checks_left_right_and_beats_the_unchecked_net(tmp_path, 
     assert "--lr-check: expected a threshold in px ≥ 0 (0: off), got '-1'" in capsys.readouterr().err
 
 
+def test_eval_no_guide_applies_the_check_and_says_so(tmp_path, capsys):
+    root = tmp_path / "scenes"
+    w = SceneWriter(root)
+    for seed in (4243, 4244):
+        w.write(sim.SimRig(sim.SimConfig(width=320, height=240, focal_px=280.0, seed=seed)).render())
+    res = {}
+    for label, extra in (("checked", []), ("unchecked", ["--lr-check", "0"])):
+        j = tmp_path / f"{label}.json"
+        assert main(["eval", "--data", str(root), "--no-guide", "--json", str(j), "--threads", "1",
+                     *extra]) == 0
+        res[label] = json.loads(j.read_text())
+    out = capsys.readouterr().out
+    assert out.count("with its own left–right check (2 px)") == 1
+    assert res["checked"]["lr_check_px"] == 2.0 and res["unchecked"]["lr_check_px"] == 0.0
+    assert not res["checked"]["guided"]
+    assert res["checked"]["mean"]["bad2"] < res["unchecked"]["mean"]["bad2"], res
+
+
 def test_infer_min_width_upsamples_a_small_camera_to_the_weights_scale(tmp_path):
     """``--min-width 640`` runs the net on the views upsampled ×4 and brings the maps back at
     160×120. The shipped weights trained on scenes 320–820 px wide: at 160 px they no longer
