@@ -55,17 +55,9 @@ def lr_consistent(disp: Tensor, disp_back: Tensor, view: str, tau: float) -> Ten
     return ((back - disp).abs() <= tau) | ~inside_mask(offset)
 
 
-def lr_fill(disp: Tensor, consistent: Tensor) -> Tensor:
-    """(B, 1, H, W) finite px: ``disp`` where ``consistent``, elsewhere the row's background
-    fill of the consistent pixels (the smaller of the nearest ones to the left and the right;
-    a row with none takes the fill down its column)."""
-    return row_fill(disp, consistent)
-
-
 def checked_sides(preds: dict[str, tuple[Tensor, Tensor]],
-                  back: dict[str, Tensor], tau: float,
-                  penalty: float = PENALTY) -> tuple[dict[str, tuple[Tensor, Tensor]], Tensor]:
-    """(preds with each side's log σ raised by ``penalty`` where it fails its check, the
+                  back: dict[str, Tensor], tau: float) -> tuple[dict[str, tuple[Tensor, Tensor]], Tensor]:
+    """(preds with each side's log σ raised by :data:`PENALTY` where it fails its check, the
     (B, 1, H, W) bool mask of center pixels that pass in at least one side): the input of
     ``online.fusion.fuse_sides``, so that a pixel hidden in one side view takes the other side's
     estimate when that one passes. preds: view → (disp, log σ), each (B, 1, H, W), px of the
@@ -73,7 +65,7 @@ def checked_sides(preds: dict[str, tuple[Tensor, Tensor]],
     out, any_ok = {}, None
     for view, (d, s) in preds.items():
         ok = lr_consistent(d, back[view], view, tau)
-        out[view] = (d, torch.where(ok, s, s + penalty))
+        out[view] = (d, torch.where(ok, s, s + PENALTY))
         any_ok = ok if any_ok is None else any_ok | ok
     return out, any_ok
 
@@ -83,7 +75,8 @@ def checked_match(match, center: Tensor, sides: dict[str, Tensor], tau: float,
     """(disparity reference px, log σ, passed) of ``center`` against ``sides`` (view → image,
     each (B, 3, H, W)) with the left–right check: every side pair matched both ways, the pairs
     fused as ``online.fusion.fuse_sides`` does among the sides that pass, and the pixels that
-    pass in none (``passed`` False) filled by :func:`lr_fill`. ``match(center, sides)`` → view
+    pass in none (``passed`` False) given the row's background fill of the passing ones
+    (``online.refine.row_fill``). ``match(center, sides)`` → view
     → (disp px, log σ) is the net's matcher (``Trainer.predict`` without hints); twice the
     matches of one plain call. scales: view → s_k as in fuse_sides."""
     preds = match(center, sides)
@@ -92,4 +85,4 @@ def checked_match(match, center: Tensor, sides: dict[str, Tensor], tau: float,
     disp, log_sigma = fuse_sides(checked, scales)
     # where no side passed, every side carried the penalty: take it off again
     log_sigma = torch.where(passed, log_sigma, log_sigma - PENALTY)
-    return lr_fill(disp, passed), log_sigma, passed
+    return row_fill(disp, passed), log_sigma, passed

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from online.consistency import checked_match, checked_sides, lr_consistent, lr_fill
+from online.consistency import checked_match, checked_sides, lr_consistent
 from online.fusion import fuse_sides
+from online.refine import row_fill
 
 W, BG, FG, X0, X1 = 60, 4.0, 10.0, 20, 40  # a foreground bar on columns X0..X1 of a background
 
@@ -40,7 +41,7 @@ def test_check_flags_exactly_the_bled_band_and_the_fill_restores_the_background(
     center, right, true = _maps(bleed=True)
     ok = lr_consistent(center, right, "right", tau=1.0)
     assert _failing(ok) == BAND
-    filled = lr_fill(center, ok)
+    filled = row_fill(center, ok)
     assert torch.equal(filled, true)  # the band takes the background on its left, not the bar
 
 
@@ -48,7 +49,7 @@ def test_a_correct_map_fails_only_where_the_side_view_cannot_see_and_the_fill_ke
     center, right, true = _maps(bleed=False)
     ok = lr_consistent(center, right, "right", tau=0.5)
     assert _failing(ok) == BAND  # an occluded pixel has no match to agree with
-    assert torch.equal(lr_fill(center, ok), true)
+    assert torch.equal(row_fill(center, ok), true)
     # a wrong map whose matches leave the image on the left: nothing to check, kept
     wrong = torch.full_like(center, 100.0)
     assert bool(lr_consistent(wrong, right, "right", tau=0.5).all())
