@@ -18,14 +18,15 @@ So, before the first training step of a process (``online.trainer.Trainer``):
 2. :func:`check_bf16_step` — one bf16 step of the actual preset on a small fixed input, against
    the same step in float32: the loss and every gradient finite, all gradients within
    ``GRAD_TOL`` and each within ``GRAD_TOL_PARAM`` (relative L2), the disparity within
-   ``DISP_TOL_PX``; then both steps timed: bf16 must pay (≤ ``SPEED_BAR`` × float32's CPU time;
-   on CPUs without bf16 instructions it is emulated and never does, so it is not even run).
+   ``DISP_TOL_PX``; then both steps timed on a larger ``SPEED_SIZE`` triplet: bf16 must pay
+   (≤ ``SPEED_BAR`` × float32's CPU time; on CPUs without bf16 instructions it is emulated and
+   never does, so it is not even run).
    It fails → the trainer runs float32, with one log line that says why and how to force
    either (``train.cpu_bf16: true | false | auto``).
 
 Both results are cached per CPU model + flags, ISA caps, torch version, thread count and preset
 (``<cache>/numerics-<key>.json``, the native kernels' cache folder), so a machine pays the check
-(~1 s of CPU) once. aarch64 runs the same checks: oneDNN (or the reference kernels) without AMX.
+(1–3 s of CPU) once. aarch64 runs the same checks: oneDNN (or the reference kernels) without AMX.
 """
 
 from __future__ import annotations
@@ -64,20 +65,24 @@ GRAD_TOL_PARAM = 1.0  # any one parameter, relative L2 (floored at GRAD_FLOOR of
 # The kernel faults the check is for give NaN or ~1e33 (caught at any floor).
 GRAD_FLOOR = 1e-2
 DISP_TOL_PX = 0.5
-# bf16 is kept only where it is right *and* pays: its step at most this share of float32's.
-# The check's small step tracks the 256×512 fine-tune step's ratio (measured here: AMX 0.65 vs
-# 0.64; capped to AVX512_CORE_BF16 1.16 vs 1.26 — that class's bf16 kernels are slower than
-# float32's on this Xeon, while an EPYC Zen 4 was reported at 0.66).
+# bf16 is kept only where it is right *and* pays: its step at most this share of float32's,
+# timed on a SPEED_SIZE triplet. Not the check's 48×96: there fixed per-call costs weigh as
+# much as the kernels, and on a real AVX-512 + bf16 CPU without AMX (AMD EPYC Zen 5, one
+# thread) its ratio was 0.86–0.93 — on either side of the bar from one run to the next — where
+# the 256×512 fine-tune step's was 0.73; at 96×192 0.67, at 128×256 0.64. (An AMX Xeon: 0.65
+# at 48×96 vs 0.64; capped to AVX512_CORE_BF16 1.16 vs 1.26, that class's bf16 kernels being
+# slower than float32's on the Xeon: both sides of the bar at any size.)
 SPEED_BAR = 0.9
 SPEED_REPEAT = 3
 CHECK_SIZE = (48, 96)  # (H, W) of the fixed input: small, so the check costs well under 2 s
+SPEED_SIZE = (96, 192)  # (H, W) the two steps are timed at: ~1.3 s of CPU on that Zen 5
 CHECK_SHIFT_PX = 4
 # The probe's convolution: the channel count and dilation of the kernel seen broken.
 PROBE_CHANNELS = 24
 PROBE_DILATION = 2
 
 # Part of the cache key: a change to what the check decides on makes every machine check anew.
-CHECK_VERSION = 3  # 3: GRAD_FLOOR 1e-3 → 1e-2; the key has the check's weights
+CHECK_VERSION = 4  # 3: GRAD_FLOOR 1e-3 → 1e-2; the key has the check's weights; 4: SPEED_SIZE
 ENV_VARS = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "ONEDNN_DEFAULT_FPMATH_MODE")
 
 
@@ -298,7 +303,7 @@ def check_bf16_step(preset, nchw_dilated: bool = False,
     if ok:
         agrees = (f"the bf16 step agrees with float32 (gradients off by {overall:.1%}, the "
                   f"worst, {worst}, by {worst_rel:.1%}; disparity by {disp_err:.2f} px)")
-        bf16_s, fp32_s = time_steps(net, images)
+        bf16_s, fp32_s = time_steps(net, check_images(SPEED_SIZE))
         ok = bf16_s <= SPEED_BAR * fp32_s
         reason = (f"{agrees} and {'pays' if ok else 'does not pay'}: step {bf16_s:.3f} s CPU "
                   f"vs float32 {fp32_s:.3f} s ({bf16_s / fp32_s:.2f}×, bar {SPEED_BAR})")
@@ -311,8 +316,9 @@ def check_bf16_step(preset, nchw_dilated: bool = False,
 
 
 def time_steps(net: nn.Module, images: dict[str, Tensor]) -> tuple[float, float]:
-    """CPU seconds (process time: steadier than wall time on a shared CPU) of the check's
-    forward + backward in bf16 and in float32, min of SPEED_REPEAT alternating calls."""
+    """CPU seconds (process time: steadier than wall time on a shared CPU) of one forward +
+    backward of ``net`` on ``images`` in bf16 and in float32, min of SPEED_REPEAT alternating
+    calls."""
     times: dict[bool, list[float]] = {True: [], False: []}
     for _ in range(SPEED_REPEAT):
         for bf16 in (True, False):
