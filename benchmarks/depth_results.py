@@ -28,7 +28,7 @@ from benchmarks.common import shared_data_dir
 from capture.multiview import Multiview
 from online.adapt import AdaptConfig, ProxiedScene, adapt
 from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
-from online.consistency import DEFAULT_TAU, checked_match
+from online.consistency import DEFAULT_TAU, MemoMatcher, checked_match
 from online.fusion import fuse_sides
 from online.guide import GUIDE_PROXY, map_guides
 from online.multiscopic import LossConfig
@@ -106,17 +106,18 @@ def net_predict(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None,
 
 
 def net_predict_checked(trainer: Trainer, mv: Multiview, auto_scale: bool = False,
-                        tau: float = DEFAULT_TAU) -> np.ndarray:
-    """Center–right disparity in reference px with the net's own left–right check (the pair
-    matched both ways, pixels that disagree by more than ``tau`` px background-filled;
-    online/consistency.py): what ``rigd infer --no-guide`` writes for a pair."""
+                        tau: float = DEFAULT_TAU) -> tuple[np.ndarray, np.ndarray]:
+    """(center–right disparity in reference px as :func:`net_predict` gives it unguided, the
+    same with the net's own left–right check: the pair matched both ways, pixels that disagree
+    by more than ``tau`` px background-filled, online/consistency.py — what ``rigd infer
+    --no-guide`` writes for a pair), from one match of the pair and one of its reverse."""
     t = _view_tensors(mv, ("center", "right"))
-
-    def match(center, sides):
-        return trainer.predict({"center": center, **sides}, auto_scale=auto_scale)
-
+    match = MemoMatcher(lambda c, sides: trainer.predict({"center": c, **sides},
+                                                         auto_scale=auto_scale))
+    s = float(mv.scale("right"))
+    plain = match(t["center"], {"right": t["right"]})["right"][0]
     d, _, _ = checked_match(match, t["center"], {"right": t["right"]}, tau)
-    return d[0, 0].numpy() / float(mv.scale("right"))
+    return plain[0, 0].numpy() / s, d[0, 0].numpy() / s
 
 
 def net_predict_sides(trainer: Trainer, mv: Multiview, ps: ProxiedScene | None = None) -> np.ndarray:

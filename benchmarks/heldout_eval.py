@@ -194,10 +194,15 @@ def evaluate_set(name: str, scenes: list[Multiview], weights: dict[str, Path],
                         for mv, h in zip(scenes, gs, strict=True)]
                 got[tag] = [r for r, _ in both]
                 got[tag.replace(label, f"{label}_both", 1)] = [f for _, f in both]
+            elif guides is None:  # the pair and its reverse: the plain and the checked row
+                pairs = [net_predict_checked(tr, mv, label in auto) for mv in scenes]
+                got[tag] = [p for p, _ in pairs]
+                got[f"{label}_lr"] = [c for _, c in pairs]
             else:
                 got[tag] = [net_predict(tr, mv, h, label in auto)
                             for mv, h in zip(scenes, gs, strict=True)]
-        got[f"{label}_lr"] = [net_predict_checked(tr, mv, label in auto) for mv in scenes]
+        if f"{label}_lr" not in got:  # three views: the batched match above gave no reverse
+            got[f"{label}_lr"] = [net_predict_checked(tr, mv, label in auto)[1] for mv in scenes]
         for tag in (label, f"{label}_lr", f"{label}_guided", f"{label}_both",
                     f"{label}_both_guided"):
             if tag in got:  # the tables' order: unguided, guided, then both side pairs

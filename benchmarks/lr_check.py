@@ -24,30 +24,13 @@ import torch
 from benchmarks.depth_results import _occluded, _view_tensors, sim_set, trainer_from
 from capture.multiview import Multiview
 from online.checkpoint import DEFAULT_WEIGHTS
-from online.consistency import checked_match
+from online.consistency import MemoMatcher, checked_match
 from online.fusion import fuse_sides
 from online.metrics import disparity_metrics
 from online.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 VAL_SEED = 777  # the training runs' validation scenes (benchmarks/train_default.py): never trained on
-
-
-class _Memo:
-    """The net's matcher with its answers kept: every τ (and the fused output) reuses the same
-    matches of a scene, so a sweep costs the four matches once."""
-
-    def __init__(self, tr: Trainer):
-        self.tr, self.seen = tr, {}
-
-    def __call__(self, center: torch.Tensor, sides: dict[str, torch.Tensor]):
-        out = {}
-        for v, img in sides.items():
-            key = (id(center), v, id(img))
-            if key not in self.seen:
-                self.seen[key] = self.tr.predict({"center": center, v: img})[v]
-            out[v] = self.seen[key]
-        return out
 
 
 def predict(tr: Trainer, mv: Multiview, taus: list[float]) -> dict[str, dict[str, tuple]]:
@@ -57,7 +40,7 @@ def predict(tr: Trainer, mv: Multiview, taus: list[float]) -> dict[str, dict[str
     views = [v for v in ("left", "right") if v in mv.images]
     t = _view_tensors(mv, ["center", *views])
     scales = {v: float(mv.scale(v)) for v in views}
-    match = _Memo(tr)
+    match = MemoMatcher(lambda c, sides: tr.predict({"center": c, **sides}))
     outputs = {"right": ["right"], **({"both": views} if len(views) > 1 else {})}
     res: dict[str, dict[str, tuple]] = {"net": {}, **{f"lr {tau:g}": {} for tau in taus}}
     for name, vs in outputs.items():

@@ -86,3 +86,37 @@ def checked_match(match, center: Tensor, sides: dict[str, Tensor], tau: float,
     # where no side passed, every side carried the penalty: take it off again
     log_sigma = torch.where(passed, log_sigma, log_sigma - PENALTY)
     return row_fill(disp, passed), log_sigma, passed
+
+
+def net_matcher(net, min_width: int | None = None):
+    """The unguided matcher :func:`checked_match` asks for, of a bare network:
+    ``match(center, sides)`` → view → (disp px, log σ) by ``online.network.match_many`` without
+    hints (``min_width`` as there)."""
+    from online.network import match_many  # the network module does not need this one
+
+    def match(center: Tensor, sides: dict[str, Tensor]) -> dict[str, tuple[Tensor, Tensor]]:
+        return match_many(net, center, sides, None, min_width=min_width)
+
+    return match
+
+
+class MemoMatcher:
+    """A matcher (``match(center, sides)`` → view → (disp, log σ)) that keeps its answers per
+    (center image, view, side image), each side matched alone: the plain output and the checked
+    one (any number of τ) of a scene then cost its matches once. The images are held with the
+    answers, so a freed tensor's id can never hit another's entry."""
+
+    def __init__(self, match):
+        self.match = match
+        self.seen: dict[tuple[int, str, int], tuple[Tensor, Tensor, tuple[Tensor, Tensor]]] = {}
+
+    def __call__(self, center: Tensor, sides: dict[str, Tensor]) -> dict[str, tuple[Tensor, Tensor]]:
+        out = {}
+        for view, img in sides.items():
+            key = (id(center), view, id(img))
+            hit = self.seen.get(key)
+            if hit is None or hit[0] is not center or hit[1] is not img:
+                hit = (center, img, self.match(center, {view: img})[view])
+                self.seen[key] = hit
+            out[view] = hit[2]
+        return out

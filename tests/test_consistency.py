@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from online.consistency import checked_match, checked_sides, lr_consistent
+from online.consistency import MemoMatcher, checked_match, checked_sides, lr_consistent, net_matcher
 from online.fusion import fuse_sides
 from online.refine import row_fill
 
@@ -105,6 +105,42 @@ def test_checked_match_matches_each_pair_both_ways_and_fills_what_fails_everywhe
     assert torch.equal(disp, true)
     assert int((~passed).sum()) == 3 * int(FG - BG)
     assert float(log_sigma.abs().max()) == 0.0  # the penalty taken off where no side passed
+
+
+def test_the_memo_matches_each_image_pair_once_and_gives_the_same_answers():
+    center, right, _ = _maps(bleed=True)
+    img_c, img_r = torch.zeros(1, 3, 3, W), torch.ones(1, 3, 3, W)
+    calls = []
+
+    def match(c, sides):
+        (view, img), = sides.items()
+        calls.append((view, float(img.mean())))
+        return {view: (center if c is img_c else right, torch.zeros_like(center))}
+
+    memo = MemoMatcher(match)
+    plain = memo(img_c, {"right": img_r})["right"][0]
+    got = checked_match(memo, img_c, {"right": img_r}, tau=1.0)
+    assert calls == [("right", 1.0), ("left", 0.0)]  # the plain match was not run again
+    assert torch.equal(got[0], checked_match(match, img_c, {"right": img_r}, tau=1.0)[0])
+    assert plain is center
+    other = torch.full_like(img_r, 2.0)  # another image: matched, not read from the memo
+    memo(img_c, {"right": other})
+    assert calls[-1] == ("right", 2.0) and len(memo.seen) == 3
+
+
+def test_the_net_matcher_is_the_networks_unguided_match():
+    from online.checkpoint import DEFAULT_WEIGHTS, load_network
+    from online.network import match_many
+
+    net = load_network(DEFAULT_WEIGHTS, torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    c, r = torch.rand(1, 3, 32, 64, generator=g), torch.rand(1, 3, 32, 64, generator=g)
+    with torch.no_grad():
+        a = net_matcher(net)(c, {"right": r})["right"]
+        b = match_many(net, c, {"right": r})["right"]
+        up = net_matcher(net, min_width=128)(c, {"right": r})["right"]
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert up[0].shape == a[0].shape and not torch.equal(up[0], a[0])  # min_width reaches it
 
 
 @pytest.mark.slow

@@ -21,7 +21,7 @@ import torch
 
 from online.baseline import proxy_baseline
 from online.checkpoint import load_network, resolve_checkpoint
-from online.consistency import REVERSED, checked_match
+from online.consistency import REVERSED, checked_match, net_matcher
 from online.data import SceneDataset
 from online.guide import scene_guides
 from online.metrics import METRIC_NAMES, disparity_metrics, mean_metrics
@@ -105,9 +105,7 @@ def run(args) -> int:
                 # unguided: what `rigd infer --no-guide` writes (rows of a rig only: the check
                 # mirrors along the row)
                 if guides is None and args.lr_check > 0 and side in REVERSED:
-                    d, _, _ = checked_match(
-                        lambda r, v: match_many(net, r, v, None, min_width=args.min_width),
-                        *pair, args.lr_check)
+                    d, _, _ = checked_match(net_matcher(net, args.min_width), *pair, args.lr_check)
                 else:
                     d, _ = match_many(net, *pair, guides, min_width=args.min_width)[side]
             pred = d[0, 0].float().cpu().numpy()

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from online.checkpoint import load_network, resolve_checkpoint
-from online.consistency import checked_match
+from online.consistency import checked_match, net_matcher
 from online.fusion import fuse_sides
 from online.guide import scene_guides
 from online.network import LOG_SIGMA_LIMIT, match_many
@@ -108,9 +108,8 @@ def run(args) -> int:
     sides = {v: t[v] for v in ("right", "left") if v in t}
     with torch.no_grad():
         if guides is None and args.lr_check > 0:  # unguided: the net's own left–right check
-            disp, log_sigma, _ = checked_match(
-                lambda c, s: match_many(net, c, s, None, min_width=args.min_width),
-                t["center"], sides, args.lr_check)
+            disp, log_sigma, _ = checked_match(net_matcher(net, args.min_width), t["center"], sides,
+                                                   args.lr_check)
         else:
             out = match_many(net, t["center"], sides, guides, min_width=args.min_width)
             disp, log_sigma = fuse_sides(out)
