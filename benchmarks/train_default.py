@@ -118,13 +118,16 @@ def real_triplets(step: int, read_eval_data: bool = False) -> list[ProxiedScene]
     return out
 
 
-def real_pairs(dirs: list[str], widths: list[int], crop: tuple[int, int]) -> list[ProxiedScene]:
+def real_pairs(dirs: list[str], widths: list[int], crop: tuple[int, int],
+               mirror: bool = False) -> list[ProxiedScene]:
     """Unlabelled rectified pairs (``<dir>/**/left.*`` + ``right.*``, capture.datasets.load_pair;
     a folder with ``center.*`` too is a collinear three-view set) at each of ``widths`` px wide
     (a scale augmentation: the same scene at several sizes), each with its proxy (SGBM's
     left–right check on a pair, the three-view cross-check on a set). Sets smaller than
-    ``crop`` at a width are left out there."""
-    from capture.datasets import load_pair, pair_at_width, pair_folders
+    ``crop`` at a width are left out there. ``mirror``: each two-view pair also mirrored
+    (capture.datasets.mirrored_pair, name ``…-m``, its own proxy): the right view as a
+    reference too. A three-view set is mirrored per batch already (online.adapt.sample_batch)."""
+    from capture.datasets import load_pair, mirrored_pair, pair_at_width, pair_folders
 
     thumbs = evaluation_thumbnails()
     out = []
@@ -140,7 +143,10 @@ def real_pairs(dirs: list[str], widths: list[int], crop: tuple[int, int]) -> lis
                 h = mv.images["center"].shape[0]
                 if h < crop[0] or w < crop[1]:
                     continue
-                out.append(scene_from_multiview(mv, f"pair-{folder.parent.name}-{folder.name}-w{w}"))
+                name = f"pair-{folder.parent.name}-{folder.name}-w{w}"
+                out.append(scene_from_multiview(mv, name))
+                if mirror and "left" not in mv.images:
+                    out.append(scene_from_multiview(mirrored_pair(mv), f"{name}-m"))
     return out
 
 
@@ -260,6 +266,9 @@ def parser() -> argparse.ArgumentParser:
                          "alone in --real-fraction of the batches from --real-from on")
     ap.add_argument("--real-width", type=int, nargs="+", default=[620],
                     help="widths the pairs are resized to, px (each pair at each width)")
+    ap.add_argument("--real-mirror", action="store_true",
+                    help="each two-view pair also mirrored (the flipped right view as the "
+                         "reference, the flipped left as its match): twice the reference views")
     ap.add_argument("--scene-cache", default=None,
                     help="folder (outside the repository) that keeps the rendered sim scenes "
                          "between starts (benchmarks/scene_cache.py): a restart then reads "
@@ -295,7 +304,8 @@ def main(argv=None) -> int:
         print("WARNING --read-eval-data: training on the evaluation-only shared Middlebury "
               "scenes; this run's held-out figures on them are contaminated", flush=True)
     pairs, multi = split_by_views(
-        real_pairs(args.real_dir, args.real_width, tuple(args.crop)) if args.real_dir else [])
+        real_pairs(args.real_dir, args.real_width, tuple(args.crop), args.real_mirror)
+        if args.real_dir else [])
     three = real1 + real2 + multi  # the real three-view scenes, drawn apart from the pairs
     if args.real_dir:
         print(f"real pairs: {len(pairs)} scene(s), three-view sets: {len(multi)} scene(s) from "

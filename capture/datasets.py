@@ -261,6 +261,21 @@ def pair_at_width(mv: Multiview, width: int) -> Multiview:
     return _pair_multiview(images, None, {**mv.extra, "scale": mv.extra["scale"] * scale})
 
 
+def mirrored_pair(mv: Multiview) -> Multiview:
+    """A two-view pair seen in a mirror: the right image flipped left–right is the reference
+    ``center`` and the flipped left image its ``right``. That is a rectified pair again, with
+    the right view's own disparities (≥ 0, the same scale): every pair gives a second
+    reference view, its occlusions on the other side of each object, and the very pair the
+    left–right check matches in reverse (online/consistency.py). Ground truth, where there is
+    any, is the other view's and is not carried."""
+    if set(mv.images) != {"center", "right"}:
+        raise ValueError(f"mirrored_pair: expected a two-view pair (center, right), got "
+                         f"{sorted(mv.images)}")
+    images = {"center": np.ascontiguousarray(mv.images["right"][:, ::-1]),
+              "right": np.ascontiguousarray(mv.images["center"][:, ::-1])}
+    return _pair_multiview(images, None, {**mv.extra, "mirrored": True})
+
+
 def read_pfm(path: str | Path) -> np.ndarray:
     """A one-channel PFM image (``Pf``) as float32 (H, W), top row first; inf stays inf.
 

@@ -175,3 +175,56 @@ def test_middlebury2014_ground_truth_warps_the_right_view():
         # the ground truth maps the left view onto the right one; 2 px off it does not
         assert warp_error(mv, "right") < 0.6 * warp_error(mv, "right", offset=2.0)
         assert (mv.gt_disparity > 0).mean() > 0.9
+
+
+def _two_layer_pair(w: int = 240, h: int = 96, a: int = 100, b: int = 160, d_bg: int = 3,
+                    d_fg: int = 10):
+    """(left, right) uint8 RGB of a textured background at ``d_bg`` px and a textured
+    foreground band at ``d_fg`` px over columns [a, b) of the left view (the reference)."""
+    rng = np.random.default_rng(7)
+    tex = lambda n: cv2.GaussianBlur(rng.integers(0, 255, (h, n, 3), np.uint8), (3, 3), 0)  # noqa: E731
+    bg, fg = tex(w + d_bg), tex(w + d_fg)
+    left, right = bg[:, :w].copy(), bg[:, d_bg:d_bg + w].copy()
+    left[:, a:b] = fg[:, a:b]  # a point at x in the left view is at x − d in the right one
+    right[:, a - d_fg:b - d_fg] = fg[:, a:b]
+    return left, right
+
+
+def test_a_mirrored_pair_is_a_rectified_pair_with_the_right_views_disparities():
+    from capture.datasets import _pair_multiview, mirrored_pair
+    from online.adapt import ProxiedScene
+
+    left, right = _two_layer_pair()
+    mv = _pair_multiview({"center": left, "right": right}, None, {"scale": 1.0})
+    m = mirrored_pair(mv)
+    assert np.array_equal(m.images["center"], right[:, ::-1])
+    assert np.array_equal(m.images["right"], left[:, ::-1]) and m.extra["mirrored"]
+    ps = ProxiedScene.from_multiview(m, "m")
+    # the right view's foreground [90, 150) lies at [240 − 150, 240 − 90) once flipped
+    fg = ps.keep[8:-8, 96:144]
+    bg = ps.keep[8:-8, 170:230]
+    assert fg.mean() > 0.5 and bg.mean() > 0.5
+    assert abs(float(np.median(ps.proxy[8:-8, 96:144][fg])) - 10.0) < 0.5
+    assert abs(float(np.median(ps.proxy[8:-8, 170:230][bg])) - 3.0) < 0.5
+    # the views swapped without the flip are no pair: the matcher finds nothing there
+    swapped = ProxiedScene.from_multiview(
+        _pair_multiview({"center": right, "right": left}, None, {"scale": 1.0}), "s")
+    assert swapped.keep[8:-8, 170:230].mean() < 0.5 * bg.mean()
+    three = _pair_multiview({"left": left, "center": left, "right": right}, None, {})
+    with pytest.raises(ValueError, match="two-view pair"):
+        mirrored_pair(three)
+
+
+def test_training_reads_each_pair_mirrored_too_when_asked(tmp_path):
+    from benchmarks import train_default
+
+    left, right = _two_layer_pair(w=400, h=192, a=150, b=260)
+    folder = tmp_path / "real" / "p"
+    folder.mkdir(parents=True)
+    cv2.imwrite(str(folder / "left.png"), left)
+    cv2.imwrite(str(folder / "right.png"), right)
+    plain = train_default.real_pairs([str(tmp_path / "real")], [400], (160, 320))
+    both = train_default.real_pairs([str(tmp_path / "real")], [400], (160, 320), mirror=True)
+    assert [s.name for s in plain] == ["pair-real-p-w400"]
+    assert [s.name for s in both] == ["pair-real-p-w400", "pair-real-p-w400-m"]
+    assert np.array_equal(both[1].images["center"], both[0].images["right"][:, ::-1])
