@@ -12,7 +12,7 @@ import pytest
 from online.liveview import rest_after
 from rig.app.datafeed import DataFeed
 from rig.cputime import TASKS, CpuLedger, shares, thread_cpu_s
-from tests.waiting import HANG_S
+from tests.waiting import HANG_S, wait_until
 
 linux = pytest.mark.skipif(not TASKS.is_dir(), reason="per-thread CPU times need /proc")
 
@@ -38,7 +38,11 @@ def test_a_busy_thread_is_counted_in_its_group_and_kept_after_it_ends():
     assert set(alive) == {"work", "idle", "pools", "other"}
     assert alive["work"] >= 0.08 and alive["idle"] == 0.0  # the longest matching prefix wins
     assert ended["work"] >= alive["work"]  # a thread's time outlives the thread
-    assert thread_cpu_s() is not None and t.native_id not in thread_cpu_s()
+    # the kernel drops the thread from /proc a moment after Python's join returns (the test
+    # below): on a busy machine that moment is long, so wait for it
+    assert thread_cpu_s() is not None
+    assert wait_until(lambda: t.native_id not in thread_cpu_s())
+    assert ledger.sample()["work"] >= ended["work"]  # and its time is still counted
 
 
 def test_a_joined_thread_still_listed_by_the_os_keeps_its_group(monkeypatch):
