@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.ringbuffer import Batch, RingBuffer
+from online.consistency import REVERSED, checked_match
 from rig.configfile import NON_NEGATIVE, POSITIVE, setting
 from rig.errors import DataError
 from rig.views import reference_view
@@ -196,13 +197,17 @@ def center_crop(batch: Batch, crop_hw: tuple[int, int]) -> Batch:
 
 def predict_reference(trainer, batch: Batch, device=None, guide: bool = False,
                       pair_only: bool = False, guide_cfg=None,
-                      min_width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      min_width: int | None = None,
+                      lr_check: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Center disparity (B, H, W) px in reference-baseline units and log σ (B, H, W).
     guide: a guided trainer takes each set's multiscopic proxy as its hint (online/guide.py:
     two SGBM runs per set; the evaluations do, the live view where ``finetune.live.guided``).
     pair_only: match the center–reference pair alone (the proxy still uses every view).
     guide_cfg: the hint's ``online.proxy.ProxyConfig`` (default ``online.guide.GUIDE_PROXY``).
-    min_width: upsample narrower sets first (online/network.py ``match_many``)."""
+    min_width: upsample narrower sets first (online/network.py ``match_many``).
+    lr_check: unguided only, > 0: the reference pair with the net's own left–right check at
+    this threshold, px (online/consistency.py, what ``rigd infer --no-guide`` writes): the
+    pair matched both ways, twice the network time."""
     import torch
 
     t = to_tensors(batch, device)
@@ -216,10 +221,14 @@ def predict_reference(trainer, batch: Batch, device=None, guide: bool = False,
         guides = {v: g.to(device) for v, g in batch_guides(
             batch.images, {v: s for v, s in batch.scales.items() if v != "center"},
             guide_cfg or GUIDE_PROXY).items() if v in images}
+    ref = reference_view(images)
     with torch.no_grad():
-        out = trainer.predict(images, guides, min_width=min_width)
-    ref = reference_view(list(out))
-    disp, log_sigma = out[ref]
+        if lr_check > 0 and guides is None and ref in REVERSED:
+            disp, log_sigma, _ = checked_match(
+                lambda c, sides: trainer.predict({"center": c, **sides}, min_width=min_width),
+                images["center"], {ref: images[ref]}, lr_check)
+        else:
+            disp, log_sigma = trainer.predict(images, guides, min_width=min_width)[ref]
     s = batch.scales[ref].reshape(-1, 1, 1)
     return disp[:, 0].float().cpu().numpy() / s, log_sigma[:, 0].float().cpu().numpy()
 

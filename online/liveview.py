@@ -45,7 +45,7 @@ import numpy as np
 from capture.multiview import Multiview
 from capture.ringbuffer import Batch
 from online.finetune import predict_reference, score
-from rig.configfile import setting
+from rig.configfile import NON_NEGATIVE, setting
 from rig.errors import DataError
 from rig.views import reference_view
 
@@ -74,6 +74,14 @@ class LiveViewConfig:
     # 160×120 sim pair scores 7.9 px as given, 0.19 px upsampled to 640 (docs/RESULTS.md §3a).
     # Costs the larger forward: null (off) by default.
     min_width: int | None = setting(None, (lambda v: v >= 16, "≥ 16 px (or null: off)"))
+    # Unguided frames: the net's own left–right check at this threshold, px (online/
+    # consistency.py; what `rigd infer --no-guide` writes at its default 2): the shown pair
+    # matched both ways, the pixels that disagree background-filled. On the 640×480 sim
+    # (seeds 3–6, shipped weights) at scale 2: Bad-2 4.88 → 4.06 %, in the occlusions 48.8 →
+    # 26.3 % (EPE 0.505 → 0.521 px: the fill is coarse); at scale 1: 2.35 → 1.72 %. It doubles
+    # the frame's network time, on the CPU the trainer shares, so it is off (0) by default; a
+    # rig with CPU to spare sets 2
+    lr_check: float = setting(0.0, NON_NEGATIVE)
     # `rigd finetune --data` with a viewer sink: the live view shows the stored scenes in turn
     # and rests after each frame so that it is busy at most this fraction of the time (a frame
     # of t seconds is followed by t·(1/share − 1) s of rest); the training thread gets the
@@ -260,7 +268,7 @@ class LiveView:
             else:
                 pred, log_sigma = predict_reference(
                     self.model, downscale(reference_pair(batch), s), self.device,
-                    min_width=self.cfg.min_width)
+                    min_width=self.cfg.min_width, lr_check=self.cfg.lr_check)
         self.infer_times.append(time.monotonic() - t0)
         disp, sig = pred[0] * s, log_sigma[0]  # disparity in px of the working size
         self.last_grab_ns = grab_ns(mv)

@@ -247,23 +247,31 @@ def test_the_sim_examples_live_scale_keeps_the_default_weights_disparity_usable(
     assert guided_epe < 2.0 * full_epe + 0.5, (guided_epe, full_epe)
 
 
-def test_a_guided_live_view_hints_the_shown_pair_from_every_view_and_is_closer_to_the_truth():
-    # finetune.live.guided: the multiscopic proxy of all three views (cross-checked) as the
-    # hint of the center–right pair, which alone is matched; with the shipped weights the
-    # guided frames are closer to the ground truth than the unguided ones on the same sets
+def _shipped_model(seen: list, key) -> Trainer:
+    """The shipped weights in a trainer whose every predict call appends ``key(images,
+    guides)`` to ``seen``."""
     from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 
     torch.set_num_threads(1)
     model = Trainer(TrainConfig(preset="small"))
     load_checkpoint(DEFAULT_WEIGHTS, model)
-    seen: list = []
     real = model.predict
 
     def predict(images, guides=None, min_width=None):
-        seen.append((set(images), None if guides is None else set(guides)))
+        seen.append(key(images, guides))
         return real(images, guides, min_width)
 
     model.predict = predict
+    return model
+
+
+def test_a_guided_live_view_hints_the_shown_pair_from_every_view_and_is_closer_to_the_truth():
+    # finetune.live.guided: the multiscopic proxy of all three views (cross-checked) as the
+    # hint of the center–right pair, which alone is matched; with the shipped weights the
+    # guided frames are closer to the ground truth than the unguided ones on the same sets
+    seen: list = []
+    model = _shipped_model(seen, lambda images, guides: (set(images),
+                                                       None if guides is None else set(guides)))
     got: dict[bool, list] = {False: [], True: []}
     for guided in (False, True):
         view = LiveView(LiveViewConfig(scale=1, guided=guided), lambda **_: None, model,
@@ -277,3 +285,29 @@ def test_a_guided_live_view_hints_the_shown_pair_from_every_view_and_is_closer_t
     # does not (seeds 3–6: guided 0.267 against 0.253 and 0.243: the unguided net is as good
     # there and the small images' hint noisier), so the claim is tested at 640
     assert np.mean(got[True]) < np.mean(got[False]), got
+
+
+def test_the_live_views_left_right_check_matches_the_pair_both_ways_and_fixes_occlusions():
+    # finetune.live.lr_check: the unguided frames with the net's own left–right check (what
+    # `rigd infer --no-guide` writes): the shown pair and its reverse are matched, and the
+    # background hidden in the right view, where the net bleeds the foreground, comes out
+    # closer to the truth than without the check on the same sets
+    seen: list = []
+    model = _shipped_model(seen, lambda images, guides: tuple(sorted(images)))
+    got: dict[float, list] = {0.0: [], 2.0: []}
+    for tau in got:
+        view = LiveView(LiveViewConfig(scale=1, lr_check=tau), lambda **_: None, model,
+                        on_metrics=lambda step, m, t=tau: got[t].append(m))
+        for seed in (3, 4):
+            view.show(SimRig(SimConfig(width=640, height=480, focal_px=560.0, seed=seed)).capture())
+    # unchecked: center→right once a frame; checked: that, then right as the reference
+    assert seen == [("center", "right")] * 2 + [("center", "right"), ("center", "left")] * 2
+    occ = {t: np.mean([m["bad2_occ"] for m in ms]) for t, ms in got.items()}
+    assert occ[2.0] < 0.9 * occ[0.0], occ
+    assert np.mean([m["bad2"] for m in got[2.0]]) <= np.mean([m["bad2"] for m in got[0.0]])
+    from rig.app.config import parse_rig
+    from rig.errors import ConfigError
+
+    assert parse_rig({"finetune": {"live": {"lr_check": 2}}}).finetune.live.lr_check == 2.0
+    with pytest.raises(ConfigError, match=r"^finetune.live.lr_check: expected a number ≥ 0, got -1$"):
+        parse_rig({"finetune": {"live": {"lr_check": -1}}})

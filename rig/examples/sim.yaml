@@ -24,7 +24,9 @@ finetune:            # the learner's own configs: online.trainer.TrainConfig, Lo
   # guided: true hints the live net with each set's multiscopic proxy, as `rigd infer` does
   # (EPE 6.2 → 0.59 px here, grab → display +0.1 s on a CPU that also trains; README, Depth);
   # min_width: 640 runs the shown pair upsampled to the weights' training width (for a camera
-  # much smaller than 640 px; it costs the larger forward, so not here)
+  # much smaller than 640 px; it costs the larger forward, so not here); lr_check: 2 gives the
+  # unguided frames the net's own left–right check, as `rigd infer --no-guide` (Bad-2 4.9 →
+  # 4.1 % here, twice the network time per frame)
   live: {scale: 2}
 rerun:
   sink: save
