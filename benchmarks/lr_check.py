@@ -3,9 +3,10 @@ sim's validation scenes (ideal and hard) for the threshold τ, then — with one
 held-out sets (``--heldout``; docs/RESULTS.md §0, the evaluation split).
 
 Methods, center→right and (three views) both side pairs fused by σ: ``net`` plain; ``lr τ``
-checked both ways, the failing pixels background-filled. Per set: EPE px, Bad-2 % over every
-pixel with ground truth, Bad-2 in the occluded region (where the sim knows it) and the share of
-pixels the check fills.
+checked both ways, the failing pixels background-filled; ``lr τ+sp`` the same with
+StereoSGBM's speckle filter after the check (what ``rigd infer --no-guide`` writes since
+2026-12-24). Per set: EPE px, Bad-2 % over every pixel with ground truth, Bad-2 in the occluded
+region (where the sim knows it) and the share of pixels filled.
 
     python -m benchmarks.lr_check --threads 1 [--tau 0.5 1 2] [--n 8] [--heldout --tau T]
         [--checkpoint C] [--out benchmarks/results/lr_check.json]
@@ -27,6 +28,7 @@ from online.checkpoint import DEFAULT_WEIGHTS
 from online.consistency import MemoMatcher, checked_match
 from online.fusion import fuse_sides
 from online.metrics import disparity_metrics
+from online.sgbm import SPECKLE_WINDOW
 from online.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,22 +36,23 @@ VAL_SEED = 777  # the training runs' validation scenes (benchmarks/train_default
 
 
 def predict(tr: Trainer, mv: Multiview, taus: list[float]) -> dict[str, dict[str, tuple]]:
-    """method ("net", "lr τ") → output ("right": center→right alone; with a left view also
-    "both": the side pairs fused) → (disparity (H, W) reference px, share of pixels filled by
-    the check)."""
+    """method ("net", "lr τ", "lr τ+sp") → output ("right": center→right alone; with a left
+    view also "both": the side pairs fused) → (disparity (H, W) reference px, share of pixels
+    filled)."""
     views = [v for v in ("left", "right") if v in mv.images]
     t = _view_tensors(mv, ["center", *views])
     scales = {v: float(mv.scale(v)) for v in views}
     match = MemoMatcher(lambda c, sides: tr.predict({"center": c, **sides}))
     outputs = {"right": ["right"], **({"both": views} if len(views) > 1 else {})}
-    res: dict[str, dict[str, tuple]] = {"net": {}, **{f"lr {tau:g}": {} for tau in taus}}
+    res: dict[str, dict[str, tuple]] = {"net": {}}
     for name, vs in outputs.items():
         sides = {v: t[v] for v in vs}
         d, _ = fuse_sides(match(t["center"], sides), scales)
         res["net"][name] = (d[0, 0].numpy(), 0.0)
         for tau in taus:
-            d, _, passed = checked_match(match, t["center"], sides, tau, scales)
-            res[f"lr {tau:g}"][name] = (d[0, 0].numpy(), float((~passed).float().mean()))
+            for tag, window in ((f"lr {tau:g}", 0), (f"lr {tau:g}+sp", SPECKLE_WINDOW)):
+                d, _, kept = checked_match(match, t["center"], sides, tau, scales, window)
+                res.setdefault(tag, {})[name] = (d[0, 0].numpy(), float((~kept).float().mean()))
     return res
 
 

@@ -17,11 +17,13 @@ should give ``D_s(u + sign·D_c(u)) ≈ D_c(u)``. Shapes: (B, 1, H, W), px of th
 
 from __future__ import annotations
 
+import cv2
 import torch
 from torch import Tensor
 
 from online.fusion import fuse_sides
 from online.refine import row_fill
+from online.sgbm import SPECKLE_RANGE_PX, SPECKLE_WINDOW
 from online.warp import VIEW_GEOMETRY, inside_mask, sample_shifted
 
 # the reversed pair of each side view: the side image takes the center's place, and the
@@ -55,6 +57,27 @@ def lr_consistent(disp: Tensor, disp_back: Tensor, view: str, tau: float) -> Ten
     return ((back - disp).abs() <= tau) | ~inside_mask(offset)
 
 
+def speckles(disp: Tensor, valid: Tensor, window: int = SPECKLE_WINDOW,
+             range_px: float = SPECKLE_RANGE_PX) -> Tensor:
+    """(B, 1, H, W) bool: True on the ``valid`` pixels of ``disp`` (both (B, 1, H, W), px) that
+    lie in a speckle — a 4-connected region whose neighbours differ by at most ``range_px``
+    and that has fewer than ``window`` pixels: OpenCV's ``filterSpeckles``, the filter
+    StereoSGBM applies to its own output (online/sgbm.py), at 1/16 px as SGBM's fixed point.
+    The invalid pixels bound the regions. window 0: none."""
+    out = torch.zeros_like(valid)
+    if window <= 0:
+        return out
+    invalid = -16  # below every disparity the net gives (≥ 0)
+    d16 = torch.round(disp.detach().float() * 16).clamp(-32767, 32767).to(torch.int16).cpu().numpy()
+    ok = valid.cpu().numpy()
+    for b in range(d16.shape[0]):
+        img = d16[b, 0].copy()
+        img[~ok[b, 0]] = invalid
+        cv2.filterSpeckles(img, invalid, int(window), int(round(range_px * 16)))
+        out[b, 0] = torch.from_numpy((img == invalid) & ok[b, 0])
+    return out
+
+
 def checked_sides(preds: dict[str, tuple[Tensor, Tensor]],
                   back: dict[str, Tensor], tau: float) -> tuple[dict[str, tuple[Tensor, Tensor]], Tensor]:
     """(preds with each side's log σ raised by :data:`PENALTY` where it fails its check, the
@@ -71,21 +94,24 @@ def checked_sides(preds: dict[str, tuple[Tensor, Tensor]],
 
 
 def checked_match(match, center: Tensor, sides: dict[str, Tensor], tau: float,
-                  scales: dict[str, float] | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """(disparity reference px, log σ, passed) of ``center`` against ``sides`` (view → image,
+                  scales: dict[str, float] | None = None,
+                  speckle_window: int = SPECKLE_WINDOW) -> tuple[Tensor, Tensor, Tensor]:
+    """(disparity reference px, log σ, kept) of ``center`` against ``sides`` (view → image,
     each (B, 3, H, W)) with the left–right check: every side pair matched both ways, the pairs
-    fused as ``online.fusion.fuse_sides`` does among the sides that pass, and the pixels that
-    pass in none (``passed`` False) given the row's background fill of the passing ones
-    (``online.refine.row_fill``). ``match(center, sides)`` → view
-    → (disp px, log σ) is the net's matcher (``Trainer.predict`` without hints); twice the
-    matches of one plain call. scales: view → s_k as in fuse_sides."""
+    fused as ``online.fusion.fuse_sides`` does among the sides that pass, then StereoSGBM's
+    speckle filter (:func:`speckles`, regions under ``speckle_window`` px; 0 = off), and the
+    pixels that pass in no side or sit in a speckle (``kept`` False) given the row's background
+    fill of the kept ones (``online.refine.row_fill``) — SGBM's own post-processing and fill.
+    ``match(center, sides)`` → view → (disp px, log σ) is the net's matcher (``Trainer.predict``
+    without hints); twice the matches of one plain call. scales: view → s_k as in fuse_sides."""
     preds = match(center, sides)
     back = {v: match(img, {REVERSED[v]: center})[REVERSED[v]][0] for v, img in sides.items()}
     checked, passed = checked_sides(preds, back, tau)
     disp, log_sigma = fuse_sides(checked, scales)
     # where no side passed, every side carried the penalty: take it off again
     log_sigma = torch.where(passed, log_sigma, log_sigma - PENALTY)
-    return row_fill(disp, passed), log_sigma, passed
+    kept = passed & ~speckles(disp, passed, speckle_window)
+    return row_fill(disp, kept), log_sigma, kept
 
 
 def net_matcher(net, min_width: int | None = None):

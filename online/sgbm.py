@@ -51,6 +51,13 @@ def fill_invalid(disp: np.ndarray) -> np.ndarray:
     return d
 
 
+# StereoSGBM's speckle filter here: a connected region (neighbours within SPECKLE_RANGE_PX of
+# each other) of fewer than SPECKLE_WINDOW pixels is invalid. The net's left–right checked
+# output gets the same filter (online/consistency.py), so both meet on one post-processing.
+SPECKLE_WINDOW = 100
+SPECKLE_RANGE_PX = 2
+
+
 def sgbm_disparity(center_rgb: np.ndarray, right_rgb: np.ndarray, max_disp: int,
                    block: int = 5, fill: bool = True) -> np.ndarray:
     """(H, W) float32 disparity px of the center view (I_c(u) ≈ I_r(u − D)), from (H, W, 3)
@@ -66,7 +73,8 @@ def sgbm_disparity(center_rgb: np.ndarray, right_rgb: np.ndarray, max_disp: int,
     matcher = cv2.StereoSGBM_create(
         minDisparity=0, numDisparities=n, blockSize=block,
         P1=8 * 3 * block * block, P2=32 * 3 * block * block,
-        disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+        disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=SPECKLE_WINDOW,
+        speckleRange=SPECKLE_RANGE_PX,
         preFilterCap=63, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     )
     raw = matcher.compute(cv2.cvtColor(center_rgb, cv2.COLOR_RGB2BGR),

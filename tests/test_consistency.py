@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from online.consistency import MemoMatcher, checked_match, checked_sides, lr_consistent, net_matcher
+from online.consistency import (
+    MemoMatcher,
+    checked_match,
+    checked_sides,
+    lr_consistent,
+    net_matcher,
+    speckles,
+)
 from online.fusion import fuse_sides
 from online.refine import row_fill
 
@@ -100,11 +107,46 @@ def test_checked_match_matches_each_pair_both_ways_and_fills_what_fails_everywhe
             return {"right": (center, torch.zeros_like(center))}
         return {"left": (right, torch.zeros_like(right))}
 
-    disp, log_sigma, passed = checked_match(match, img_c, {"right": img_r}, tau=1.0)
+    # the speckle filter off: this 3-row map is one speckle (test below)
+    disp, log_sigma, passed = checked_match(match, img_c, {"right": img_r}, tau=1.0,
+                                            speckle_window=0)
     assert calls == ["right", "left"]  # center→right, then right as reference against the center
     assert torch.equal(disp, true)
     assert int((~passed).sum()) == 3 * int(FG - BG)
     assert float(log_sigma.abs().max()) == 0.0  # the penalty taken off where no side passed
+
+
+def test_speckles_are_sgbms_small_islands_and_the_fill_replaces_them():
+    from online.sgbm import SPECKLE_WINDOW
+
+    d = torch.full((1, 1, 40, 60), 5.0)
+    d[0, 0, 10:15, 10:15] = 12.0  # 25 px off by 7: a speckle
+    d[0, 0, 20:35, 30:50] = 9.0  # 300 px: an object, kept
+    d[0, 0, 2:4, 40:42] = 6.5  # within 2 px of its neighbours: part of the plane
+    valid = torch.ones_like(d, dtype=torch.bool)
+    valid[0, 0, :, 0] = False  # invalid pixels stay out of it
+    sp = speckles(d, valid)
+    assert int(sp.sum()) == 25 and bool(sp[0, 0, 10:15, 10:15].all())
+    assert not bool(speckles(d, valid, window=0).any())
+    assert int(speckles(d, valid, window=400).sum()) == 25 + 300  # the object is small too
+    # through checked_match: a correct map (a tilted plane both ways) with an island
+    plane = torch.full((1, 1, 40, 60), 5.0)
+    island = plane.clone()
+    island[0, 0, 10:15, 30:35] = 12.0
+    back = plane.clone()
+    back[0, 0, 10:15, 18:23] = 12.0  # the reverse agrees: the check alone keeps the island
+    img_c, img_r = torch.zeros(1, 3, 40, 60), torch.ones(1, 3, 40, 60)
+
+    def match(c, sides):
+        (view, _), = sides.items()
+        m = island if c is img_c else back
+        return {view: (m, torch.zeros_like(m))}
+
+    kept_off = checked_match(match, img_c, {"right": img_r}, tau=1.0, speckle_window=0)
+    got, _, kept = checked_match(match, img_c, {"right": img_r}, tau=1.0)
+    assert bool(kept_off[2][0, 0, 10:15, 30:35].all()) and SPECKLE_WINDOW == 100
+    assert not bool(kept[0, 0, 10:15, 30:35].any())
+    assert torch.equal(got, plane)  # the row fill puts the plane back
 
 
 def test_the_memo_matches_each_image_pair_once_and_gives_the_same_answers():

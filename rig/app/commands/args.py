@@ -85,6 +85,6 @@ def add_guide_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr-check", type=_px_or_off, default=LR_CHECK_PX, metavar="PX",
                    help="without the hint (--no-guide, or weights with no guided stage): match "
                         "each pair both ways and replace the center pixels whose two disparities "
-                        "differ by more than PX by the row's background fill, as StereoSGBM's "
-                        f"own left–right check (default {LR_CHECK_PX:g}; 0: off, half the "
-                        "network time)")
+                        "differ by more than PX, and the speckles (regions under 100 px), by the "
+                        "row's background fill, as StereoSGBM's own left–right check and speckle "
+                        f"filter (default {LR_CHECK_PX:g}; 0: off, half the network time)")

@@ -6,8 +6,8 @@ Writes to OUT_DIR: ``disparity.png`` (16-bit, disparity × 256, the KITTI conven
 (float32 σ). With a LEFT image both pairs are matched and each pixel keeps the estimate with
 the smaller σ (the left pair is assumed to have the same baseline as the right one). Without the hint
 (``--no-guide``) every pair is also matched the other way and the center pixels whose two
-disparities disagree by more than ``--lr-check`` px take the row's background fill
-(online/consistency.py).
+disparities disagree by more than ``--lr-check`` px, or that sit in a speckle (StereoSGBM's
+filter: a region under 100 px), take the row's background fill (online/consistency.py).
 
 The implementation: :mod:`rig.app.commands.infer` holds the parser, so that
 ``rigd infer --help`` imports no torch.
