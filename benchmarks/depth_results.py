@@ -28,7 +28,7 @@ from benchmarks.common import shared_data_dir
 from capture.multiview import Multiview
 from online.adapt import AdaptConfig, ProxiedScene, adapt
 from online.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
-from online.consistency import DEFAULT_TAU, MemoMatcher, checked_match
+from online.consistency import DEFAULT_TAU, MemoMatcher, checked_match, trainer_matcher
 from online.fusion import fuse_sides
 from online.guide import GUIDE_PROXY, map_guides
 from online.multiscopic import LossConfig
@@ -112,8 +112,7 @@ def net_predict_checked(trainer: Trainer, mv: Multiview, auto_scale: bool = Fals
     by more than ``tau`` px background-filled, online/consistency.py — what ``rigd infer
     --no-guide`` writes for a pair), from one match of the pair and one of its reverse."""
     t = _view_tensors(mv, ("center", "right"))
-    match = MemoMatcher(lambda c, sides: trainer.predict({"center": c, **sides},
-                                                         auto_scale=auto_scale))
+    match = MemoMatcher(trainer_matcher(trainer, auto_scale=auto_scale))
     s = float(mv.scale("right"))
     plain = match(t["center"], {"right": t["right"]})["right"][0]
     d, _, _ = checked_match(match, t["center"], {"right": t["right"]}, tau)

@@ -25,7 +25,7 @@ import torch
 from benchmarks.depth_results import _occluded, _view_tensors, sim_set, trainer_from
 from capture.multiview import Multiview
 from online.checkpoint import DEFAULT_WEIGHTS
-from online.consistency import MemoMatcher, checked_match
+from online.consistency import MemoMatcher, checked_match, trainer_matcher
 from online.fusion import fuse_sides
 from online.metrics import disparity_metrics
 from online.sgbm import SPECKLE_WINDOW
@@ -42,7 +42,7 @@ def predict(tr: Trainer, mv: Multiview, taus: list[float]) -> dict[str, dict[str
     views = [v for v in ("left", "right") if v in mv.images]
     t = _view_tensors(mv, ["center", *views])
     scales = {v: float(mv.scale(v)) for v in views}
-    match = MemoMatcher(lambda c, sides: tr.predict({"center": c, **sides}))
+    match = MemoMatcher(trainer_matcher(tr))
     outputs = {"right": ["right"], **({"both": views} if len(views) > 1 else {})}
     res: dict[str, dict[str, tuple]] = {"net": {}}
     for name, vs in outputs.items():

@@ -126,6 +126,16 @@ def net_matcher(net, min_width: int | None = None):
     return match
 
 
+def trainer_matcher(trainer, **predict_kw):
+    """The same matcher of a trainer: ``match(center, sides)`` by ``Trainer.predict`` without
+    hints (``predict_kw``: its ``auto_scale``, ``min_width``)."""
+
+    def match(center: Tensor, sides: dict[str, Tensor]) -> dict[str, tuple[Tensor, Tensor]]:
+        return trainer.predict({"center": center, **sides}, **predict_kw)
+
+    return match
+
+
 class MemoMatcher:
     """A matcher (``match(center, sides)`` → view → (disp, log σ)) that keeps its answers per
     (center image, view, side image), each side matched alone: the plain output and the checked

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.ringbuffer import Batch, RingBuffer
-from online.consistency import REVERSED, checked_match
+from online.consistency import REVERSED, checked_match, trainer_matcher
 from rig.configfile import NON_NEGATIVE, POSITIVE, setting
 from rig.errors import DataError
 from rig.views import reference_view
@@ -206,8 +206,8 @@ def predict_reference(trainer, batch: Batch, device=None, guide: bool = False,
     guide_cfg: the hint's ``online.proxy.ProxyConfig`` (default ``online.guide.GUIDE_PROXY``).
     min_width: upsample narrower sets first (online/network.py ``match_many``).
     lr_check: unguided only, > 0: the reference pair with the net's own left–right check at
-    this threshold, px (online/consistency.py, what ``rigd infer --no-guide`` writes): the
-    pair matched both ways, twice the network time."""
+    this threshold, px, and StereoSGBM's speckle filter (online/consistency.py, what ``rigd
+    infer --no-guide`` writes): the pair matched both ways, twice the network time."""
     import torch
 
     t = to_tensors(batch, device)
@@ -224,9 +224,8 @@ def predict_reference(trainer, batch: Batch, device=None, guide: bool = False,
     ref = reference_view(images)
     with torch.no_grad():
         if lr_check > 0 and guides is None and ref in REVERSED:
-            disp, log_sigma, _ = checked_match(
-                lambda c, sides: trainer.predict({"center": c, **sides}, min_width=min_width),
-                images["center"], {ref: images[ref]}, lr_check)
+            disp, log_sigma, _ = checked_match(trainer_matcher(trainer, min_width=min_width),
+                                               images["center"], {ref: images[ref]}, lr_check)
         else:
             disp, log_sigma = trainer.predict(images, guides, min_width=min_width)[ref]
     s = batch.scales[ref].reshape(-1, 1, 1)

@@ -76,7 +76,8 @@ class LiveViewConfig:
     min_width: int | None = setting(None, (lambda v: v >= 16, "≥ 16 px (or null: off)"))
     # Unguided frames: the net's own left–right check at this threshold, px (online/
     # consistency.py; what `rigd infer --no-guide` writes at its default 2): the shown pair
-    # matched both ways, the pixels that disagree background-filled. On the 640×480 sim
+    # matched both ways, the pixels that disagree and SGBM's speckles background-filled
+    # (figures measured before the speckle filter, which §0i adds). On the 640×480 sim
     # (seeds 3–6, shipped weights) at scale 2: Bad-2 4.88 → 4.06 %, in the occlusions 48.8 →
     # 26.3 % (EPE 0.505 → 0.521 px: the fill is coarse); at scale 1: 2.35 → 1.72 %. It doubles
     # the frame's network time, on the CPU the trainer shares, so it is off (0) by default; a

@@ -129,7 +129,7 @@ def test_speckles_are_sgbms_small_islands_and_the_fill_replaces_them():
     assert int(sp.sum()) == 25 and bool(sp[0, 0, 10:15, 10:15].all())
     assert not bool(speckles(d, valid, window=0).any())
     assert int(speckles(d, valid, window=400).sum()) == 25 + 300  # the object is small too
-    # through checked_match: a correct map (a tilted plane both ways) with an island
+    # through checked_match: a correct map (a plane both ways) with an island
     plane = torch.full((1, 1, 40, 60), 5.0)
     island = plane.clone()
     island[0, 0, 10:15, 30:35] = 12.0
