@@ -88,7 +88,9 @@ class LossConfig:
     w_proxy: float = 0.5
     # Proxy fill (online/proxy.py proxy_fill_loss): weight of the same robust L1 in the proxy's
     # holes, to the row's background fill of the kept labels (what the no-network baseline puts
-    # there). 0 = off (the shipped weights were trained without it).
+    # there). 0 = off. The shipped weights trained their last leg with 0.025
+    # (online/weights/README.md); fine-tuning keeps 0: with 0.025 adapting them on KITTI 2012
+    # raised Bad-2 more (docs/RESULTS.md §0j: on a slanted road the row fill is wrong).
     w_proxy_fill: float = 0.0
     # Supervised term (online/supervised.py) for batches that carry exact ground truth ("gt",
     # the sim's; synthetic pretraining, benchmarks/pretrain.py): w_supervised · (smooth-L1_β
