@@ -59,13 +59,16 @@ def export_scenes(scenes: list[Multiview], out: Path) -> int:
 
 
 def finetune(scenes_dir: Path, ckpt_dir: Path, steps: int, start: Path, holdout_every: int,
-             summary: Path) -> dict:
-    """``rigd finetune --data`` in this process; returns its summary (the ``--summary-json``)."""
+             summary: Path, rig: str | None = None) -> dict:
+    """``rigd finetune --data`` in this process (``--rig rig`` when given: its ``finetune:``
+    settings); returns its summary (the ``--summary-json``)."""
     from rig.app.cli import main
 
     argv = ["finetune", "--data", str(scenes_dir), "--steps", str(steps), "--checkpoint",
             str(start), "--checkpoint-dir", str(ckpt_dir), "--rerun", "none",
             "--holdout-every", str(holdout_every), "--summary-json", str(summary)]
+    if rig:
+        argv += ["--rig", rig]
     print("rigd " + " ".join(argv), flush=True)
     status = main(argv)
     if status != 0:
@@ -104,6 +107,9 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", default=str(DEFAULT_WEIGHTS), help="the start weights")
     ap.add_argument("--holdout-every", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the scoring")
+    ap.add_argument("--rig", default=None,
+                    help="a rig file whose finetune: settings the adaptation uses (default: the "
+                         "built-in sim's, i.e. fine-tuning's defaults)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "adapt_heldout.json"))
     args = ap.parse_args(argv)
     import torch
@@ -118,12 +124,12 @@ def main(argv=None) -> int:
     print(f"{name}: {n} scenes written to {work / 'scenes'} without ground truth", flush=True)
     t0 = time.monotonic()
     summary = finetune(work / "scenes", work / "ckpt", args.steps, Path(args.checkpoint),
-                       args.holdout_every, work / "summary.json")
+                       args.holdout_every, work / "summary.json", args.rig)
     t_ft = time.monotonic() - t0
     res = evaluate_set(name, scenes, {"start": Path(args.checkpoint),
                                       "adapted": work / "ckpt" / "latest.pt"})
     out = {"set": args.set, "steps": args.steps, "holdout_every": args.holdout_every,
-           "start_weights": args.checkpoint, "finetune_s": t_ft, "finetune_summary": summary,
+           "start_weights": args.checkpoint, "rig": args.rig, "finetune_s": t_ft, "finetune_summary": summary,
            "result": res, "criteria": criteria(res), "date": time.strftime("%Y-%m-%d %H:%M")}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1, default=float))

@@ -92,6 +92,17 @@ class LossConfig:
     # (online/weights/README.md); fine-tuning keeps 0: with 0.025 adapting them on KITTI 2012
     # raised Bad-2 more (docs/RESULTS.md §0j: on a slanted road the row fill is wrong).
     w_proxy_fill: float = 0.0
+    # Start-weights anchor (online/anchor.py): weight of the robust L1 from the net's disparity
+    # to the disparity of the weights the trainer's first step started from, in the proxy's
+    # holes (where the data has no say). 0 = off, fine-tuning included: at 0.1, 200 steps of
+    # `rigd finetune --data` with the shipped weights no longer raised KITTI 2012's Bad-2
+    # (checked 6.20 % against 6.41 without it, guided 5.87 against 5.93) but kept less of
+    # KITTI 2015's gain (guided 7.31 against 7.22) and, on three views, all of the triplets'
+    # (docs/RESULTS.md §0k)
+    w_anchor: float = 0.0
+    # ... on batches with both side views too (False: on a stereo pair's batches only; with a
+    # view on each side the multiscopic terms see into the holes, online/anchor.py)
+    anchor_multiscopic: bool = False
     # Supervised term (online/supervised.py) for batches that carry exact ground truth ("gt",
     # the sim's; synthetic pretraining, benchmarks/pretrain.py): w_supervised · (smooth-L1_β
     # + w_sup_nll · Laplacian NLL of log σ + sup_nll_offset, the disparity σ in px being
@@ -117,6 +128,8 @@ class LossConfig:
         if self.w_proxy < 0 or self.w_proxy_fill < 0:
             raise ConfigError(f"loss w_proxy, w_proxy_fill: expected ≥ 0, got {self.w_proxy}, "
                               f"{self.w_proxy_fill}")
+        if self.w_anchor < 0:
+            raise ConfigError(f"loss w_anchor: expected ≥ 0 (0 = off), got {self.w_anchor}")
         if self.w_supervised < 0 or self.w_sup_nll < 0 or self.sup_beta < 0:
             raise ConfigError(f"loss w_supervised, w_sup_nll, sup_beta: expected ≥ 0, got "
                               f"{self.w_supervised}, {self.w_sup_nll}, {self.sup_beta}")
@@ -149,7 +162,8 @@ def loss_views(available, mode: str) -> list[str]:
     return views[:1] if mode == "2-images" else views
 
 
-def _scale(scales: dict[str, Tensor], view: str, like: Tensor) -> Tensor:
+def view_scale(scales: dict[str, Tensor], view: str, like: Tensor) -> Tensor:
+    """The (B, 1, 1, 1) factor from reference px to ``view``'s px (1 where ``scales`` has none)."""
     s = scales.get(view)
     if s is None:
         return torch.ones(like.shape[0], 1, 1, 1, dtype=like.dtype, device=like.device)
@@ -201,13 +215,13 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
         labels, keep = proxy
         views = loss_views(outputs, cfg.mode)
         terms["proxy"] = torch.stack([
-            proxy_loss(outputs[v][0].float() / _scale(scales, v, outputs[v][0]), labels.float(),
+            proxy_loss(outputs[v][0].float() / view_scale(scales, v, outputs[v][0]), labels.float(),
                        keep) for v in views]).mean()
         terms["total"] = terms["total"] + cfg.w_proxy * terms["proxy"]
         if cfg.w_proxy_fill > 0:
             target, holes = proxy_fill_target(labels, keep)  # once: the same for every view
             terms["proxy_fill"] = torch.stack([
-                proxy_loss(outputs[v][0].float() / _scale(scales, v, outputs[v][0]), target,
+                proxy_loss(outputs[v][0].float() / view_scale(scales, v, outputs[v][0]), target,
                            holes) for v in views]).mean()
             terms["total"] = terms["total"] + cfg.w_proxy_fill * terms["proxy_fill"]
     return terms
@@ -257,7 +271,7 @@ def _loss_at_level(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor, T
     ref = {}
     for v in views:
         d, s = outputs[v]
-        ref[v] = (d.float() / _scale(scales, v, d), s.float())
+        ref[v] = (d.float() / view_scale(scales, v, d), s.float())
 
     warps, sigmas = [], []
     for src in views:  # the disparity that warps
@@ -265,7 +279,7 @@ def _loss_at_level(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor, T
         for img_view in views:  # the image that is warped
             if img_view != src and not cfg.uses_cross:
                 continue
-            disp = d_ref * _scale(scales, img_view, d_ref)
+            disp = d_ref * view_scale(scales, img_view, d_ref)
             warps.append(warp_to_center(images[img_view].float(), disp, img_view))
             sigmas.append(log_sigma)
     # every warp against the center in one batch (P·B images): the mean over it is the mean

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from online import numerics
+from online.anchor import anchor_loss
 from online.guide import drop_guide, pair_guides
 from online.multiscopic import LossConfig, loss_views, multiscopic_loss
 from online.network import MultiscopicNet, get_preset, match_auto, match_many, with_max_disp
@@ -186,6 +187,9 @@ class Trainer:
         self.scaler = torch.amp.GradScaler("cuda", enabled=self._amp_dtype == torch.float16)
         self.step_count = 0
         self.skipped_steps = 0
+        # loss.w_anchor > 0: a frozen copy of the weights the first step of this trainer starts
+        # from (after any checkpoint was loaded; a resumed run anchors to the resumed weights)
+        self.anchor_net: MultiscopicNet | None = None
 
     # -- internals -------------------------------------------------------------------------
 
@@ -272,11 +276,35 @@ class Trainer:
                               self.cfg.guide_block)
         return pair_guides(proxy, keep, scales, views)
 
-    def _loss_terms(self, batch: dict) -> dict[str, Tensor]:
+    def _start_anchor(self) -> None:
+        """Freeze a copy of the current weights as the anchor (online/anchor.py), once."""
+        if self.cfg.loss.w_anchor > 0 and self.anchor_net is None:
+            self._settle_precision()  # the copy takes the net's layout workaround with it
+            self.anchor_net = copy.deepcopy(self.net).eval()
+            for prm in self.anchor_net.parameters():
+                prm.requires_grad_(False)
+
+    def _anchor_term(self, batch: dict, images: dict[str, Tensor], scales: dict[str, Tensor],
+                     views, guides, outputs) -> Tensor:
+        """The anchor loss of this batch: the start weights' disparities on the same crop (no
+        gradient, eval mode), compared on the proxy's holes (every pixel without a proxy)."""
+        with torch.no_grad(), self._autocast():
+            start = match_many(self.anchor_net, images["center"], {v: images[v] for v in views},
+                               guides)
+        if "proxy_keep" in batch:
+            holes = ~batch["proxy_keep"].to(self.device).bool()
+        else:
+            holes = torch.ones_like(outputs[views[0]][0], dtype=torch.bool)
+        return anchor_loss(outputs, start, scales, holes, list(views))
+
+    def _loss_terms(self, batch: dict, anchor: bool = False) -> dict[str, Tensor]:
+        """The loss terms of ``batch``; ``anchor``: with the start-weights anchor (training
+        steps only: the guard's held-back loss stays the self-supervised one)."""
         images, scales = self._to_device(batch)
         sides = [v for v in images if v != "center"]
         views = loss_views(sides, self.cfg.loss.mode)
-        outputs = self._outputs(images, views, self._guides(batch, scales, views))
+        guides = self._guides(batch, scales, views)
+        outputs = self._outputs(images, views, guides)
         proxy = None
         if "proxy" in batch and self.cfg.loss.w_proxy > 0:
             proxy = (batch["proxy"].to(self.device).float(),
@@ -290,6 +318,10 @@ class Trainer:
                                    nll_offset=lc.sup_nll_offset)
             terms = add_supervised(terms, outputs, batch["gt"].to(self.device).float(), scales,
                                    lc.w_supervised, sup)
+        if anchor and self.anchor_net is not None and (len(sides) == 1
+                                                      or self.cfg.loss.anchor_multiscopic):
+            terms["anchor"] = self._anchor_term(batch, images, scales, views, guides, outputs)
+            terms["total"] = terms["total"] + self.cfg.loss.w_anchor * terms["anchor"]
         return terms
 
     def _all_agree_finite(self, ok: bool) -> bool:
@@ -315,7 +347,8 @@ class Trainer:
                 if isinstance(m, nn.modules.batchnorm._BatchNorm):
                     m.eval()
         self.optimizer.zero_grad(set_to_none=True)
-        terms = self._loss_terms(batch)
+        self._start_anchor()
+        terms = self._loss_terms(batch, anchor=True)
         total = terms["total"]
         result = {k: float(v.detach()) for k, v in terms.items()}
         finite = self._all_agree_finite(bool(torch.isfinite(total)))
