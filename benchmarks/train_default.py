@@ -236,6 +236,11 @@ def parser() -> argparse.ArgumentParser:
                     help="λ4, the edge-aware smoothness weight (the paper's 0.03)")
     ap.add_argument("--full-res-from", type=int, default=1500)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--cpu-bf16", default="auto", choices=("auto", "true", "false"),
+                    help="CPU precision (train.cpu_bf16). auto: the numerics guard's choice, which "
+                         "times bf16 against float32 once per machine, so under another load the "
+                         "same command can train in the other precision (leg 16's regeneration "
+                         "on a loaded CPU did: online/weights/README.md); pin it to repeat a run")
     ap.add_argument("--device", default="cpu",
                     help="torch device of the trainer: cpu, cuda (mixed precision, "
                          "TrainConfig.amp) or cuda:N")
@@ -289,13 +294,15 @@ def main(argv=None) -> int:
                       w_smooth=args.w_smooth,
                       full_res_from_step=args.full_res_from)
     cfg = TrainConfig(preset="small", lr=args.lr, batch=args.batch, loss=loss,
-                      trainable=args.train_only, guide_train=args.train_only != "all")
+                      trainable=args.train_only, guide_train=args.train_only != "all",
+                      cpu_bf16=args.cpu_bf16)
     trainer = Trainer(cfg, device=args.device)
     if args.resume and (out / "last.pt").exists():
         load_checkpoint(out / "last.pt", trainer)
     elif args.init:
         load_checkpoint(Path(args.init), trainer)
-    print(f"start at step {trainer.step_count}", flush=True)
+    # the precision is part of the recipe: bf16 and float32 runs of one command differ
+    print(f"start at step {trainer.step_count}, {trainer.precision}", flush=True)
     ema = start_ema(trainer, out, args.ema_decay, args.resume)
 
     t0 = time.monotonic()
