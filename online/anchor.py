@@ -33,8 +33,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from online.multiscopic import view_scale
-from online.proxy import proxy_loss
+from online.multiscopic import reference_l1, view_scale
 
 
 def anchor_loss(outputs: dict[str, tuple[Tensor, Tensor]], start: dict[str, tuple[Tensor, Tensor]],
@@ -48,12 +47,6 @@ def anchor_loss(outputs: dict[str, tuple[Tensor, Tensor]], start: dict[str, tupl
     if missing:
         raise ValueError(f"anchor: views {missing} have no output from both nets; got "
                          f"{sorted(outputs)} and {sorted(start)}")
-    terms = []
-    for v in views:
-        d = outputs[v][0].float()
-        s = view_scale(scales, v, d)
-        terms.append(proxy_loss(d / s, start[v][0].detach().float() / s, holes))
-    total = terms[0]
-    for t in terms[1:]:
-        total = total + t
-    return total / len(terms)
+    target = {v: start[v][0].detach().float() / view_scale(scales, v, start[v][0].float())
+              for v in views}
+    return reference_l1(outputs, scales, views, target, holes)

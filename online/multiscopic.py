@@ -214,17 +214,24 @@ def multiscopic_loss(images: dict[str, Tensor], outputs: dict[str, tuple[Tensor,
     if cfg.w_proxy > 0 and proxy is not None:
         labels, keep = proxy
         views = loss_views(outputs, cfg.mode)
-        terms["proxy"] = torch.stack([
-            proxy_loss(outputs[v][0].float() / view_scale(scales, v, outputs[v][0]), labels.float(),
-                       keep) for v in views]).mean()
+        terms["proxy"] = reference_l1(outputs, scales, views, labels.float(), keep)
         terms["total"] = terms["total"] + cfg.w_proxy * terms["proxy"]
         if cfg.w_proxy_fill > 0:
             target, holes = proxy_fill_target(labels, keep)  # once: the same for every view
-            terms["proxy_fill"] = torch.stack([
-                proxy_loss(outputs[v][0].float() / view_scale(scales, v, outputs[v][0]), target,
-                           holes) for v in views]).mean()
+            terms["proxy_fill"] = reference_l1(outputs, scales, views, target, holes)
             terms["total"] = terms["total"] + cfg.w_proxy_fill * terms["proxy_fill"]
     return terms
+
+
+def reference_l1(outputs: dict[str, tuple[Tensor, Tensor]], scales: dict[str, Tensor],
+                 views, target: Tensor | dict[str, Tensor], mask: Tensor) -> Tensor:
+    """Mean over ``views`` of :func:`online.proxy.proxy_loss` (the robust L1 on ``mask``)
+    between each view's disparity in reference px and ``target`` — one (B, 1, H, W) map of
+    reference px for every view, or a map per view. mask: (B, 1, H, W) bool. 0-d tensor."""
+    return torch.stack([
+        proxy_loss(outputs[v][0].float() / view_scale(scales, v, outputs[v][0]),
+                   target[v] if isinstance(target, dict) else target, mask)
+        for v in views]).mean()
 
 
 def quantile_rows(x: Tensor, q: float) -> Tensor:
