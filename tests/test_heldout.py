@@ -186,6 +186,31 @@ def test_adapt_heldout_exports_without_ground_truth_and_judges_by_the_issue_bars
     assert lines[2].endswith(": met") and len(lines) == 3
 
 
+def test_adapt_heldout_passes_the_rig_file_to_the_finetune_command(tmp_path, monkeypatch):
+    import json
+
+    import rig.app.cli as cli
+    from benchmarks import adapt_heldout
+
+    seen = []
+
+    def fake_main(argv):
+        seen.append(argv)
+        Path(argv[argv.index("--summary-json") + 1]).write_text(json.dumps({"steps_run": 3}))
+        return 0
+
+    monkeypatch.setattr(cli, "main", fake_main)
+    args = (tmp_path / "scenes", tmp_path / "ckpt", 3, tmp_path / "start.pt", 4)
+    assert adapt_heldout.finetune(*args, tmp_path / "a.json") == {"steps_run": 3}
+    assert "--rig" not in seen[0]  # the built-in sim's settings: fine-tuning's defaults
+    adapt_heldout.finetune(*args, tmp_path / "b.json", rig="my-rig.yaml")
+    assert seen[1][seen[1].index("--rig") + 1] == "my-rig.yaml"
+    # a failing command is named, not swallowed
+    monkeypatch.setattr(cli, "main", lambda argv: 2)
+    with pytest.raises(DataError, match="exited with status 2"):
+        adapt_heldout.finetune(*args, tmp_path / "c.json")
+
+
 def test_finetune_refuses_a_holdout_period_below_two(tmp_path, capsys):
     assert main(["finetune", "--data", str(tmp_path), "--steps", "1",
                  "--holdout-every", "1"]) == 2

@@ -1,11 +1,14 @@
-"""benchmarks/train_default_gpu.sh: the command it runs is one train_default accepts (a flag
-renamed there would otherwise surface only on a GPU machine, hours into a lent session)."""
+"""The training scripts' command lines: benchmarks/train_default_gpu.sh runs a command
+train_default accepts (a flag renamed there would otherwise surface only on a GPU machine, hours
+into a lent session), and train_default's precision flag."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 from pathlib import Path
+
+import pytest
 
 from benchmarks import train_default
 
@@ -44,3 +47,17 @@ def test_the_gpu_script_says_what_is_missing(tmp_path):
                         str(tmp_path / "run")], env=env, capture_output=True, text=True,
                        timeout=60)
     assert r.returncode != 0 and "set RIGD_REAL" in r.stderr
+
+
+def test_train_default_pins_the_cpu_precision(tmp_path):
+    # auto leaves it to the numerics guard's timing (load-dependent); true / false pin it
+    from online.trainer import TrainConfig, Trainer
+
+    def precision(*flag: str) -> str:
+        args = train_default.parser().parse_args(["--out", str(tmp_path / "run"), *flag])
+        return Trainer(TrainConfig(cpu_bf16=args.cpu_bf16), device="cpu").precision
+
+    assert train_default.parser().parse_args(["--out", "x"]).cpu_bf16 == "auto"
+    assert precision("--cpu-bf16", "false") == "fp32"
+    with pytest.raises(SystemExit):
+        train_default.parser().parse_args(["--out", "x", "--cpu-bf16", "maybe"])
